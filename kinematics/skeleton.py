@@ -97,6 +97,16 @@ for _j in ORDER[::-1]:
     if PARENTS[_j] >= 0:
         _SUBTREE[PARENTS[_j]] += _SUBTREE[_j]
 
+# The branch fits in one batch: each branch's children padded to the most any branch has.
+# A pad is the branch joint itself with weight 0 (a zero offset): it adds exact zeros.
+_BR = np.array(BRANCHES, int)
+_NKIDS = max(len(CHILDREN[b]) for b in BRANCHES)
+_BR_KIDS = np.array([list(CHILDREN[b]) + [b] * (_NKIDS - len(CHILDREN[b])) for b in BRANCHES])     # (B, C)
+_BR_WEIGHT = np.array([[_SUBTREE[c] for c in CHILDREN[b]] + [0.0] * (_NKIDS - len(CHILDREN[b]))
+                       for b in BRANCHES])
+_BR_REAL = np.array([c < len(CHILDREN[b]) for b in BRANCHES for c in range(_NKIDS)])   # (B * C,)
+_BR_CHILD = _BR_KIDS.ravel()[_BR_REAL]                                            # joints placed by a fit
+
 __all__ = ["J", "NAMES", "PARENTS", "ROOT", "REST_DIRS", "DEFAULT_LENGTHS_M", "CHILDREN",
            "ORDER", "BONES", "BRANCHES", "rest_offsets", "rest_pose", "bone_lengths", "fk",
            "ik", "retract", "branch_pairs"]
@@ -194,18 +204,18 @@ def _fk_m(lm: np.ndarray, root_pos_m, lengths_m, return_global=False):
     return (p, quat.from_matrix(g)) if return_global else p
 
 
-def _branch_world(pos_m: np.ndarray, j: int) -> np.ndarray:
-    """World rotation (..., 3, 3) of branch joint j: the rotation that best carries the rest
-    offsets of all its children onto where pos_m has them (weighted Kabsch, SVD). No child is
-    favoured: an exact 'primary' child put the whole fitting error on the others, and with
-    MidHip -> LHip and Neck -> LShoulder primary that was the right side (1.4x the left's
-    error). A child's weight is the joints it carries (itself and its subtree): a hip moves
-    a whole leg."""
-    kids = list(CHILDREN[j])
-    b = pos_m[..., kids, :] - pos_m[..., j:j + 1, :]                  # (..., C, 3)
+def _branch_worlds(pos_m: np.ndarray) -> np.ndarray:
+    """World rotations (..., B, 3, 3) of the branch joints BRANCHES, in one batched SVD: the
+    rotation that best carries the rest offsets of all a branch's children onto where pos_m
+    has them (weighted Kabsch). No child is favoured: an exact 'primary' child put the whole
+    fitting error on the others, and with MidHip -> LHip and Neck -> LShoulder primary that
+    was the right side (1.4x the left's error). A child's weight is the joints it carries
+    (itself and its subtree): a hip moves a whole leg. All branches at once because each fit
+    reads only pos_m (per-branch calls were a third of the solver's retraction time)."""
+    b = pos_m[..., _BR_KIDS, :] - pos_m[..., _BR, None, :]           # (..., B, C, 3)
     n = np.sqrt(np.sum(b * b, -1, keepdims=True))
-    a = REST_DIRS[kids] * n                                            # rest offsets, same lengths
-    H = np.einsum("...ci,...ck->...ik", a * _SUBTREE[kids, None], b)
+    a = REST_DIRS[_BR_KIDS] * n                                        # rest offsets, same lengths
+    H = np.einsum("...ci,...ck->...ik", a * _BR_WEIGHT[:, :, None], b)
     u, _, vt = np.linalg.svd(H)
     R = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
     d = np.sign(np.linalg.det(R))
@@ -228,9 +238,10 @@ def ik(pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     lead = pos_m.shape[:-2]
     lm = np.broadcast_to(np.eye(3), lead + (J, 3, 3)).copy()
     g = np.broadcast_to(np.eye(3), lead + (J, 3, 3)).copy()
+    gb = _branch_worlds(pos_m)                                         # (..., B, 3, 3)
     for js, kids, brs in _IK_LEVELS:
         for b in brs:
-            gj = _branch_world(pos_m, b)
+            gj = gb[..., _BRANCH_SLOT[b], :, :]
             gp = g[..., PARENTS[b], :, :] if PARENTS[b] >= 0 else np.eye(3)
             lm[..., b, :, :] = np.swapaxes(gp, -1, -2) @ gj
             g[..., b, :, :] = gj
@@ -249,9 +260,9 @@ def ik(pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 _DEPTH = np.zeros(J, int)
 for _j in ORDER[1:]:
     _DEPTH[_j] = _DEPTH[PARENTS[_j]] + 1
-_CHAIN_LEVELS = [np.array([j for j in ORDER if _DEPTH[j] == lv and PARENTS[j] not in BRANCHES])
-                 for lv in range(1, _DEPTH.max() + 1)]
-_BRANCH_BY_DEPTH = sorted(BRANCHES, key=lambda b: _DEPTH[b])
+_CHAIN = np.array([j for j in ORDER[1:] if PARENTS[j] not in BRANCHES], int)   # placed along their bone
+_LEVELS = [np.array([j for j in ORDER if _DEPTH[j] == lv], int) for lv in range(1, _DEPTH.max() + 1)]
+_BRANCH_SLOT = {b: i for i, b in enumerate(BRANCHES)}
 # ik: per depth, the single-child joints (and their child) and the branches at that depth.
 _IK_LEVELS = []
 for _lv in range(_DEPTH.max() + 1):
@@ -281,19 +292,16 @@ def retract(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndar
     foot planted on its toes)."""
     x = np.asarray(pos_m, np.float64)
     L = np.asarray(lengths_m, np.float64)
+    R = _branch_worlds(x)                                              # (..., B, 3, 3)
+    off = np.empty_like(x)                                             # each joint from its parent
+    off[..., _CHAIN, :] = _unit(x[..., _CHAIN, :] - x[..., PARENTS[_CHAIN], :]) * L[..., _CHAIN, None]
+    rest = REST_DIRS[_BR_KIDS] * L[..., _BR_KIDS, None]                # (..., B, C, 3)
+    fit = np.einsum("...bik,...bck->...bci", R, rest)
+    off[..., _BR_CHILD, :] = fit.reshape(fit.shape[:-3] + (-1, 3))[..., _BR_REAL, :]
     q = np.empty_like(x)
     q[..., ROOT, :] = x[..., ROOT, :]
-    for lv in range(1, _DEPTH.max() + 1):
-        for b in _BRANCH_BY_DEPTH:                  # branch children at this depth
-            if _DEPTH[b] == lv - 1:
-                R = _branch_world(x, b)
-                kids = list(CHILDREN[b])
-                off = REST_DIRS[kids] * L[..., kids, None]
-                q[..., kids, :] = q[..., b:b + 1, :] + np.einsum("...ik,...ck->...ci", R, off)
-        js = _CHAIN_LEVELS[lv - 1]
-        if len(js):
-            ps = PARENTS[js]
-            q[..., js, :] = q[..., ps, :] + _unit(x[..., js, :] - x[..., ps, :]) * L[..., js, None]
+    for js in _LEVELS:
+        q[..., js, :] = q[..., PARENTS[js], :] + off[..., js, :]
     ff = np.broadcast_to(np.asarray(feet_first, bool), x.shape[:-2] + (2,))
     for side, (hip, knee, ankle, heel, big, small) in enumerate(_LEGS):
         if ff[..., side].any():
