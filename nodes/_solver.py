@@ -167,8 +167,35 @@ def _base(t, k):
 
 
 def _eye(s, n):
-    """Scalar slot: s * I3 for each of n rows (s scalar or (n,))."""
+    """Scalar slot: s * I3 for each of n rows (s scalar or (n,)); a scalar's is cached."""
+    if np.ndim(s) == 0:
+        key = (float(s), n)
+        e = _EYES.get(key)
+        if e is None:
+            if len(_EYES) > 4096:
+                _EYES.clear()
+            e = _EYES[key] = np.broadcast_to(np.asarray(s, np.float64), (n,))
+        return e
     return np.broadcast_to(np.asarray(s, np.float64), (n,))
+
+
+_EYES: dict = {}
+_WINDOWS: dict = {}
+
+
+def _window(W: int) -> dict:
+    """Index arrays of a W-frame window that every call of `terms` needs (cached per W)."""
+    c = _WINDOWS.get(W)
+    if c is None:
+        tt, kk = np.meshgrid(np.arange(W), np.arange(J), indexing="ij")
+        pairs = sk.branch_pairs(sk.DEFAULT_LENGTHS_M)[0]
+        c = _WINDOWS[W] = dict(
+            tt=tt, kk=kk,
+            bone=(np.repeat(np.arange(W), len(_BONE_CHILD)), np.tile(_BONE_CHILD, W), np.tile(_BONE_PARENT, W)),
+            pair=(np.repeat(np.arange(W), len(pairs)), np.tile(pairs[:, 0], W), np.tile(pairs[:, 1], W)),
+            acc=[_base(tt[1:-1].ravel() + d, kk[1:-1].ravel()) for d in (-1, 0, 1)],
+            vel=[_base(tt[1:].ravel() + d, kk[1:].ravel()) for d in (0, -1)])
+    return c
 
 
 def _huber(r: np.ndarray, k: float) -> np.ndarray:
@@ -202,7 +229,8 @@ def _proj(x, t, k):
 def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
     """All cost terms at x (W, J, 3) for stage 1 or 2."""
     w, W, out = pb.weights, pb.W, []
-    tt, kk = np.meshgrid(np.arange(W), np.arange(J), indexing="ij")
+    win = _window(W)
+    tt, kk = win["tt"], win["kk"]
     if pb.cam is not None:
         t, k = np.nonzero((pb.conf2d > 0) & (x[:, :, 2] > 0.05))
         if len(t):
@@ -235,24 +263,21 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
             r = (x[t, k] - pb.obs3d_m[t, k]) / w.sigma_3d_m
             h = _huber(r, w.huber)
             out.append(Term(r * h[:, None], [(_base(t, k), _eye(h / w.sigma_3d_m, len(t)))]))
-    tb = np.repeat(np.arange(W), len(_BONE_CHILD))
-    ch, pa = np.tile(_BONE_CHILD, W), np.tile(_BONE_PARENT, W)
+    tb, ch, pa = win["bone"]
     out.append(_dist_term(x, tb, ch, pa, np.tile(pb.lengths_m[_BONE_CHILD], W), w.sigma_bone_m, ("bone", W)))
     pairs, pd = sk.branch_pairs(pb.lengths_m)
-    tp = np.repeat(np.arange(W), len(pairs))
-    out.append(_dist_term(x, tp, np.tile(pairs[:, 0], W), np.tile(pairs[:, 1], W),
-                          np.tile(pd, W), w.sigma_bone_m, ("pair", W)))
+    tp, p0, p1 = win["pair"]
+    out.append(_dist_term(x, tp, p0, p1, np.tile(pd, W), w.sigma_bone_m, ("pair", W)))
     if W >= 3:
-        t, k = tt[1:-1].ravel(), kk[1:-1].ravel()
-        n, s = len(t), 1.0 / w.sigma_acc_m
-        r = (x[t + 1, k] - 2 * x[t, k] + x[t - 1, k]) * s
-        out.append(Term(r, [(_base(t - 1, k), _eye(s, n)), (_base(t, k), _eye(-2 * s, n)),
-                            (_base(t + 1, k), _eye(s, n))], const=("acc", W, s)))
+        bm, b0, bp = win["acc"]
+        n, s = len(b0), 1.0 / w.sigma_acc_m
+        r = (x[2:] - 2 * x[1:-1] + x[:-2]).reshape(n, 3) * s      # rows (t, k), t = 1 .. W-2
+        out.append(Term(r, [(bm, _eye(s, n)), (b0, _eye(-2 * s, n)), (bp, _eye(s, n))],
+                        const=("acc", W, s)))
     if W >= 2:
-        t, k = tt[1:].ravel(), kk[1:].ravel()
-        n, s = len(t), 1.0 / w.sigma_vel_m
-        out.append(Term((x[t, k] - x[t - 1, k]) * s,
-                        [(_base(t, k), _eye(s, n)), (_base(t - 1, k), _eye(-s, n))],
+        b0, bm = win["vel"]
+        n, s = len(b0), 1.0 / w.sigma_vel_m
+        out.append(Term((x[1:] - x[:-1]).reshape(n, 3) * s, [(b0, _eye(s, n)), (bm, _eye(-s, n))],
                         const=("vel", W, s)))
     if W >= 2 and w.sigma_hold_m > 0:
         # An unobserved joint keeps its pose relative to the root (the body carries it)
@@ -343,7 +368,6 @@ def _full(jac):
 
 _LOWER = np.array([(i, j) for i in range(3) for j in range(3) if i >= j])
 _CONST_CACHE: dict = {}
-_INDEX_CACHE: dict = {}
 
 
 def _hessian_index(tm: Term, n: int) -> list:
@@ -369,58 +393,95 @@ def _hessian_index(tm: Term, n: int) -> list:
     return out
 
 
-def _hessian_entries(tm: Term, n: int):
-    """Flat banded indices and values of J^T J for one term (indices cached by tm.key)."""
-    key = None if tm.key is None else tm.key + (n,)
-    index = _INDEX_CACHE.get(key) if key is not None else None
-    if index is None:
+def _structure(tm: Term, n: int):
+    """What the indices of a term's J^T J and J^T r entries depend on: its declared key, or
+    its slots' variable blocks (bytes) and kinds. Equal structure, equal indices."""
+    if tm.const is not None:
+        return tm.const + (n,)
+    if tm.key is not None:
+        return tm.key + (n,)
+    return (n,) + tuple((jac.ndim, base.tobytes()) for base, jac in tm.slots)
+
+
+_PLANS: dict = {}                                 # structures of a term list -> its assembly plan
+_MAX_PLANS = 256
+
+
+def _plan(ts: list, n: int, size: int):
+    """Concatenated banded indices of J^T J (non-constant terms) and of J^T r (all terms),
+    and the slot pairs whose values go with them, in the order the values are built."""
+    ar = np.arange(3)
+    hi, gi, pairs = [], [], []
+    for tm in ts:
+        gi += [(ba[:, None] + ar).ravel() for ba, _ in tm.slots]
+        if tm.const is None:
+            index = _hessian_index(tm, n)
+            hi += [ix for _, _, ix, _ in index]
+            pairs.append([(ia, ib, pick) for ia, ib, _, pick in index])
+        else:
+            pairs.append(None)
+    hi = np.concatenate(hi)
+    assert hi.max() < size, "term couples frames further apart than the band"
+    return hi, np.concatenate(gi), pairs
+
+
+def _const_hessian(tm: Term, n: int, size: int) -> np.ndarray:
+    key = tm.const + (n,)
+    if key not in _CONST_CACHE:
         index = _hessian_index(tm, n)
-        if key is not None:
-            _INDEX_CACHE[key] = index
-    idx, val = [], []
-    for ia, ib, ix, pick in index:
+        i = np.concatenate([ix for _, _, ix, _ in index])
+        _CONST_CACHE[key] = np.bincount(i, np.concatenate(_pair_values(tm, index)), minlength=size)
+    return key
+
+
+def _pair_values(tm: Term, pairs) -> list:
+    """J^T J values of a term's slot pairs, in the order of its indices."""
+    val = []
+    for pair in pairs:
+        ia, ib, pick = pair[0], pair[1], pair[-1]
         ja, jb = tm.slots[ia][1], tm.slots[ib][1]
         if pick == "diag":
             v = np.repeat(ja * jb, 3)
         else:
             blk = np.einsum("nmi,nmj->nij", _full(ja), _full(jb))
             v = blk[:, _LOWER[:, 0], _LOWER[:, 1]] if pick == "lower" else blk
-        idx.append(ix)
         val.append(np.ravel(v))
-    return np.concatenate(idx), np.concatenate(val)
+    return val
 
 
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):
-    """J^T J in lower banded form (BAND + 1, n), J^T r (n,), and the cost 0.5 |r|^2."""
+    """J^T J in lower banded form (BAND + 1, n), J^T r (n,), and the cost 0.5 |r|^2.
+
+    The indices of every entry depend only on the terms' structure (which joints of which
+    frames they hold), which repeats from frame to frame: they are computed once per
+    structure (`_plan`) and only the values are built per call, in the same order, so the
+    sums (bincount) are the same bits as building the indices anew."""
     n = pb.W * NV
     band = min(BAND, n - 1)
     size = (band + 1) * n
-    hi, hv, gi, gv, cost = [], [], [], [], 0.0
-    ar = np.arange(3)
-    const = []
-    for tm in terms(x, pb, stage):
+    ts = terms(x, pb, stage)
+    skey = tuple(_structure(tm, n) for tm in ts)
+    plan = _PLANS.get(skey)
+    if plan is None:
+        if len(_PLANS) >= _MAX_PLANS:            # structures that changed often: start afresh
+            _PLANS.clear()
+        plan = _PLANS[skey] = _plan(ts, n, size)
+    hi, gi, pairs = plan
+    hv, gv, cost, const = [], [], 0.0, []
+    for tm, tp in zip(ts, pairs):
         cost += 0.5 * float(np.sum(tm.r * tm.r))
         for ba, ja in tm.slots:
-            gi.append((ba[:, None] + ar).ravel())
             gv.append((ja[:, None] * tm.r if ja.ndim == 1 else np.einsum("nmi,nm->ni", ja, tm.r)).ravel())
-        if tm.const is not None:
-            key = tm.const + (n,)
-            if key not in _CONST_CACHE:
-                i, v = _hessian_entries(tm, n)
-                _CONST_CACHE[key] = np.bincount(i, v, minlength=size)
-            const.append(key)
+        if tp is None:
+            const.append(_const_hessian(tm, n, size))
         else:
-            i, v = _hessian_entries(tm, n)
-            hi.append(i)
-            hv.append(v)
-    hi = np.concatenate(hi)
-    assert hi.max() < size, "term couples frames further apart than the band"
+            hv += _pair_values(tm, tp)
     ab = np.bincount(hi, np.concatenate(hv), minlength=size)
     ckey = tuple(const)
     if ckey not in _CONST_CACHE:                 # the constant terms, summed once
         _CONST_CACHE[ckey] = sum(_CONST_CACHE[k] for k in const) if const else np.zeros(size)
     ab += _CONST_CACHE[ckey]
-    g = np.bincount(np.concatenate(gi), np.concatenate(gv), minlength=n)
+    g = np.bincount(gi, np.concatenate(gv), minlength=n)
     return ab.reshape(band + 1, n), g, cost
 
 
