@@ -180,6 +180,18 @@ def _eye(s, n):
 
 
 _EYES: dict = {}
+_PAIR_LENGTHS: dict = {}
+
+
+def _pair_lengths(lengths_m: np.ndarray) -> np.ndarray:
+    """sk.branch_pairs' rest distances, cached by the lengths (held after shape_s)."""
+    key = np.asarray(lengths_m, np.float64).tobytes()
+    pd = _PAIR_LENGTHS.get(key)
+    if pd is None:
+        if len(_PAIR_LENGTHS) > 64:
+            _PAIR_LENGTHS.clear()
+        pd = _PAIR_LENGTHS[key] = sk.branch_pairs(lengths_m)[1]
+    return pd
 _WINDOWS: dict = {}
 
 
@@ -205,7 +217,7 @@ def _huber(r: np.ndarray, k: float) -> np.ndarray:
 
 
 def _dist_term(x, t, a, b, target, sigma, key=None):
-    d = x[t, a] - x[t, b]
+    d = x.reshape(-1, 3)[t * J + a] - x.reshape(-1, 3)[t * J + b]       # x[t, a] - x[t, b]
     n = np.linalg.norm(d, axis=-1)
     u = d / np.maximum(n, 1e-9)[:, None]
     r = ((n - target) / sigma)[:, None]
@@ -265,7 +277,7 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
             out.append(Term(r * h[:, None], [(_base(t, k), _eye(h / w.sigma_3d_m, len(t)))]))
     tb, ch, pa = win["bone"]
     out.append(_dist_term(x, tb, ch, pa, np.tile(pb.lengths_m[_BONE_CHILD], W), w.sigma_bone_m, ("bone", W)))
-    pairs, pd = sk.branch_pairs(pb.lengths_m)
+    pd = _pair_lengths(pb.lengths_m)
     tp, p0, p1 = win["pair"]
     out.append(_dist_term(x, tp, p0, p1, np.tile(pd, W), w.sigma_bone_m, ("pair", W)))
     if W >= 3:
