@@ -273,6 +273,7 @@ for _lv in range(_DEPTH.max() + 1):
 
 _LEGS = [tuple(INDEX[f"{s}{n}"] for n in ("Hip", "Knee", "Ankle", "Heel", "BigToe", "SmallToe"))
          for s in ("L", "R")]
+_LEG_INDEX = np.array(_LEGS)                  # (2, 6) left, right: hip, knee, ankle, heel, big toe, small toe
 
 
 def retract(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndarray = False,
@@ -303,19 +304,21 @@ def retract(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndar
     for js in _LEVELS:
         q[..., js, :] = q[..., PARENTS[js], :] + off[..., js, :]
     ff = np.broadcast_to(np.asarray(feet_first, bool), x.shape[:-2] + (2,))
-    for side, (hip, knee, ankle, heel, big, small) in enumerate(_LEGS):
-        if ff[..., side].any():
-            toe = None if toe_anchor is None else np.asarray(toe_anchor)[..., side]
-            leg = [knee, ankle, heel, big, small]
-            free = q[..., leg, :].copy()
-            _leg_ik(x, q, L, hip, knee, ankle, heel, big, small, toe)
-            if not ff[..., side].all():
-                q[..., leg, :] = np.where(ff[..., side, None, None], q[..., leg, :], free)
+    sides = np.flatnonzero(ff.reshape(-1, 2).any(axis=0))      # the legs any frame reaches by IK
+    if len(sides):                                             # both legs in one pass (side axis)
+        legs = _LEG_INDEX[sides]                               # (S, 6)
+        toe = None if toe_anchor is None else np.asarray(toe_anchor)[..., sides]
+        free = q[..., legs[:, 1:], :].copy()
+        _leg_ik(x, q, L, *legs.T, toe)
+        f = ff[..., sides]
+        if not f.all():
+            q[..., legs[:, 1:], :] = np.where(f[..., None, None], q[..., legs[:, 1:], :], free)
     return q
 
 
 def _leg_ik(x, q, L, hip, knee, ankle, heel, big, small, toe=None) -> None:
-    """In place on q: place the foot at x's heel (or big toe where `toe`), the ankle
+    """(Joint indices: ints, or (S,) arrays for S legs at once, toe then (..., S).)
+    In place on q: place the foot at x's heel (or big toe where `toe`), the ankle
     towards x's ankle, then the knee by two-bone IK from q's hip."""
     P = q[..., hip, :]
     H = x[..., heel, :]
