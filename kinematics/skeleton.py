@@ -150,21 +150,25 @@ def _skew(k: np.ndarray) -> np.ndarray:
     return (k @ _SKEW).reshape(k.shape[:-1] + (3, 3))
 
 
+_I3 = np.eye(3)
+
+
 def _between_m(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Shortest rotation matrix (..., 3, 3) taking unit u to unit v (Rodrigues); u = -v: a
     half turn about an axis normal to u."""
-    u, v = np.broadcast_arrays(u, v)
-    k = _cross(u, v)
+    k = _cross(u, v)                             # u, v broadcast against each other
     c = np.sum(u * v, axis=-1)
     opp = c < -1 + 1e-9
-    if np.any(opp):
+    any_opp = bool(opp.any())
+    if any_opp:
+        u = np.broadcast_to(u, k.shape)
         alt = _cross(u, np.array([1.0, 0.0, 0.0]))
         alt = np.where(np.sum(alt * alt, -1, keepdims=True) < 1e-8, _cross(u, np.array([0.0, 1.0, 0.0])), alt)
         alt = _unit(alt)
         half = 2 * alt[..., :, None] * alt[..., None, :] - np.eye(3)
     # R = c I + [k]x + k k^T / (1 + c)
-    r = c[..., None, None] * np.eye(3) + _skew(k) + (k[..., :, None] * k[..., None, :]) / np.maximum(1 + c, 1e-9)[..., None, None]
-    return np.where(opp[..., None, None], half, r) if np.any(opp) else r
+    r = c[..., None, None] * _I3 + _skew(k) + (k[..., :, None] * k[..., None, :]) / np.maximum(1 + c, 1e-9)[..., None, None]
+    return np.where(opp[..., None, None], half, r) if any_opp else r
 
 
 def _axis_angle_m(axis: np.ndarray, s: np.ndarray, c: np.ndarray) -> np.ndarray:
