@@ -536,9 +536,10 @@ def _die_with_parent() -> None:
         pass
 
 
-def worker_main() -> None:
-    """Entry of a node process: `python -c "...worker_main()" PLAN_JSON`."""
-    plan = Plan(**json.loads(sys.argv[1]))
+def worker_main(plan_json: str | None = None) -> None:
+    """Entry of a node process: `python -c "...worker_main()" PLAN_JSON`, or called with the
+    plan by a process forked from the forkserver (stream/forkserver.py)."""
+    plan = Plan(**json.loads(sys.argv[1] if plan_json is None else plan_json))
     _die_with_parent()
     if os.getppid() != plan.parent_pid:
         os._exit(1)

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import zmq
 
 from . import control as C
+from . import forked
 from .errors import NodeFailed
 from .graphs import Graph
 from .host import failed_to_start
@@ -239,8 +240,11 @@ class Supervisor:
         env = dict(os.environ, PLANTED_LOG_LEVEL=str(logging.getLogger("planted").getEffectiveLevel()))
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
         # own session: a terminal's Ctrl-C reaches only the supervisor, which stops nodes in order
-        w.proc = subprocess.Popen([sys.executable, "-c", WORKER, json.dumps(dataclasses.asdict(plan))],
-                                  env=env, start_new_session=True)
+        if self.ctx is None and forked.enabled():     # first start: forked, stacks already imported
+            w.proc = forked.ForkedNode(json.dumps(dataclasses.asdict(plan)), env)
+        else:
+            w.proc = subprocess.Popen([sys.executable, "-c", WORKER, json.dumps(dataclasses.asdict(plan))],
+                                      env=env, start_new_session=True)
         w.pid = w.proc.pid
         log.debug("node %s: pid %d (epoch %d)", w.name, w.pid, w.epoch)
 
@@ -316,9 +320,7 @@ class Supervisor:
         if self.mode == "processes":
             reap_stale()
         self.tmp = self._tmpdir() if self.mode == "processes" else None
-        self.ctx = zmq.Context()
-        self.router = self.ctx.socket(zmq.ROUTER)
-        self.router.linger = 0
+        self.ctx = self.router = None
         interrupted = False
         # the signal handlers cover the clean-up too: a second Ctrl-C hurries it, never skips it
         with stop_signals(self.stop, self.hurry):
@@ -327,20 +329,30 @@ class Supervisor:
                     self.security = curve_security(None if self.rt.curve is True else self.rt.curve,
                                                    self.rt.remote)
                 self._addresses()
-                self.router.bind(self.ctl_addr)
                 log.debug("graph %s: %s mode, %s flow, tmp %s", self.graph.name, self.mode,
                           "fast" if self.fast else "live", self.tmp)
+                if self.mode == "processes" and forked.enabled():
+                    for w in self.workers.values():    # forked before this process holds a context
+                        self.launch(w)
+                self.ctx = zmq.Context()
+                self.router = self.ctx.socket(zmq.ROUTER)
+                self.router.linger = 0
+                self.router.bind(self.ctl_addr)        # a node's connect before the bind is retried
                 for w in self.workers.values():
-                    self.launch(w)
+                    if w.proc is None and w.thread is None:
+                        self.launch(w)
                 if self.startup():
                     interrupted = self.loop()
                 else:
                     interrupted = True
             finally:
                 try:
-                    clean = self.shutdown()
-                    self.router.close(0)
-                    if clean:
+                    if self.router is not None:
+                        clean = self.shutdown()
+                        self.router.close(0)
+                    else:                              # failed before the control socket: no one to ask
+                        clean = self._kill_forked()
+                    if clean and self.ctx is not None:
                         self.ctx.term()
                 finally:
                     if self.tmp:
@@ -481,6 +493,13 @@ class Supervisor:
         if rc is not None and rc < 0:
             return f"killed by {signal.Signals(-rc).name}"
         return f"exit status {rc}"
+
+    def _kill_forked(self) -> bool:
+        for w in self.workers.values():
+            if w.proc is not None and w.proc.poll() is None:
+                w.proc.kill()
+                w.proc.wait()
+        return True
 
     def shutdown(self) -> bool:
         """Stop every node (teardown runs), then terminate stragglers. True if all ended."""
