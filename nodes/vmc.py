@@ -24,8 +24,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
-from pythonosc.osc_message_builder import OscMessageBuilder
 
 from planted.kinematics import quat, skeleton as sk
 from planted.stream.errors import ConfigError
@@ -39,6 +37,7 @@ log = logging.getLogger("planted")
 DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 39539
 MAX_DATAGRAM_BYTES = 1472          # Ethernet MTU 1500 - IPv4 20 - UDP 8: no IP fragmentation
 _BUNDLE_HEAD = 16                  # "#bundle\0" + 8-byte timetag
+_BUNDLE_TAG = b"#bundle\0" + struct.pack(">Q", 1)   # timetag 1: immediately (OSC 1.0)
 
 # Unity bone -> (Unity parent, BODY_25 joint it sits on, BODY_25 joint whose world rotation it
 # takes). Rotations are relative to the T-pose in both models, so they transfer directly.
@@ -133,15 +132,35 @@ def vmc_bones(joints: np.ndarray, grot: np.ndarray) -> tuple[np.ndarray, dict]:
     return root, {n: (lp[k], lq[k]) for k, n in enumerate(_NAMES)}
 
 
-def _msg(address: str, *args) -> bytes:
-    b = OscMessageBuilder(address)
-    for a in args:
-        b.add_arg(a, "s" if isinstance(a, str) else ("i" if isinstance(a, int) else "f"))
-    return b.build()
+class OscMsg:
+    """One encoded OSC message: address, dgram (bytes), size. The same bytes as python-osc's
+    OscMessageBuilder(...).build(), which parses every datagram it builds back into an
+    OscMessage (and the bundle builder once more): 6 ms of a frame's 24 messages, the VMC
+    sink's whole cost (tests/test_vmc.py checks the bytes against python-osc)."""
+    __slots__ = ("address", "dgram", "size")
+
+    def __init__(self, address: str, dgram: bytes):
+        self.address, self.dgram, self.size = address, dgram, len(dgram)
+
+
+def _osc_str(s: str) -> bytes:
+    b = s.encode("utf-8")
+    return b + b"\0" * (4 - len(b) % 4)            # NUL-terminated, padded to 4 bytes
+
+
+_OSC_FMT = {"s": None, "i": ">i", "f": ">f"}
+
+
+def _msg(address: str, *args) -> OscMsg:
+    tags = "".join("s" if isinstance(a, str) else ("i" if isinstance(a, int) else "f") for a in args)
+    out = [_osc_str(address), _osc_str("," + tags)]
+    for tag, a in zip(tags, args):
+        out.append(_osc_str(a) if tag == "s" else struct.pack(_OSC_FMT[tag], a))
+    return OscMsg(address, b"".join(out))
 
 
 def frame_messages(frame) -> list:
-    """The OSC messages (pythonosc OscMessage) for one frame, OK and T last."""
+    """The OSC messages (OscMsg) for one frame, OK and T last."""
     msgs = []
     pose = body25_pose(frame)
     if pose is not None:
@@ -173,13 +192,7 @@ def pack_bundles(msgs: list, max_bytes: int = MAX_DATAGRAM_BYTES) -> list[bytes]
         size += need
     if cur:
         out.append(cur)
-    dgrams = []
-    for group in out:
-        b = OscBundleBuilder(IMMEDIATELY)
-        for m in group:
-            b.add_content(m)
-        dgrams.append(b.build().dgram)
-    return dgrams
+    return [_BUNDLE_TAG + b"".join(struct.pack(">i", m.size) + m.dgram for m in group) for group in out]
 
 
 @dataclass(frozen=True)

@@ -304,3 +304,40 @@ def test_send_errors_are_counted_not_raised():
     sink.sock.close()
     sink.write(tpose_frame())
     assert sink.counters["send_errors"] == 1
+
+
+def test_messages_and_bundles_are_python_osc_bytes():
+    """Our encoder gives exactly python-osc's bytes (messages and bundles), without its
+    parse-back of every datagram."""
+    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+    from pythonosc.osc_message_builder import OscMessageBuilder
+    frames = walk_frames(3)
+    frames[2].meta["tracking"] = "lost"
+    for f in frames + [Frame(frame=9, t_ns=7)]:
+        msgs = frame_messages(f)
+        ref = []
+        for m in msgs:
+            b = OscMessageBuilder(m.address)
+            for a in parse_osc(m.dgram)[0][1]:
+                b.add_arg(a, "s" if isinstance(a, str) else ("i" if isinstance(a, int) else "f"))
+            ref.append(b.build())
+        assert [m.dgram for m in msgs] == [r.dgram for r in ref]
+        for limit in (300, 65507):
+            want = []
+            for group in _groups(ref, limit):
+                bb = OscBundleBuilder(IMMEDIATELY)
+                for r in group:
+                    bb.add_content(r)
+                want.append(bb.build().dgram)
+            assert pack_bundles(msgs, limit) == want
+
+
+def _groups(msgs, limit):
+    out, cur, size = [], [], 16
+    for m in msgs:
+        if cur and size + 4 + m.size > limit:
+            out.append(cur)
+            cur, size = [], 16
+        cur.append(m)
+        size += 4 + m.size
+    return out + [cur]
