@@ -68,6 +68,8 @@ class IntrinsicsOptions:
 @dataclass(frozen=True, kw_only=True)
 class VideoSourceOptions(IntrinsicsOptions, PoseOptions):
     path: str = option(REQUIRED, "the video file (video:FILE); paced at its own frame rate unless --fast")
+    pace_fps: float = option(0.0, "play the file at this rate instead of its own (0: its own); a camera-like "
+                             "source at any rate (bench/live.py: 30)", "frames/s")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -149,8 +151,11 @@ class VideoSource(PoseSource):
     """`video:FILE`: decoded frame by frame; paced at the container's fps unless fast=True."""
     Options = VideoSourceOptions
 
-    def __init__(self, path: str, *, fast: bool = False, **kw):
+    def __init__(self, path: str, *, fast: bool = False, pace_fps: float = 0.0, **kw):
         super().__init__(**kw)
+        if not (isinstance(pace_fps, (int, float)) and 0.0 <= pace_fps <= 1000.0):
+            raise ConfigError(f"pace_fps must be 0 (the file's own rate) or a rate up to 1000, not {pace_fps!r}")
+        self.pace_fps = float(pace_fps)
         self.path = Path(path)
         self.fast = bool(fast)
         self.source_id = f"video:{path}"
@@ -180,7 +185,7 @@ class VideoSource(PoseSource):
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
         if not 1.0 <= fps <= 1000.0:
             raise SourceError(f"video file {self.path}: the container gives no usable frame rate ({fps})")
-        self.cap, self.fps = cap, fps
+        self.cap, self.fps = cap, self.pace_fps or fps
         self.frame_count = max(0, int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0))   # 0: unknown
         super().setup()
 

@@ -12,7 +12,7 @@ import pytest
 from planted.stream.options import RunOptions
 from planted.nodes.camera import DEFAULT_HFOV_DEG, VideoSource, WebcamSource, load_intrinsics
 from planted.nodes.pose import BlazePose
-from planted.stream.errors import SourceError
+from planted.stream.errors import ConfigError, SourceError
 from planted.stream.messages import decode, encode
 from planted.stream.paths import SHARED_DATA
 from tests.conftest import need
@@ -56,6 +56,20 @@ def test_video_is_paced_in_real_time(pose):
     n = sum(1 for _ in src.frames())
     assert n == 6
     assert time.monotonic() - t >= 5 / src.fps - 0.01
+
+
+def test_video_paced_at_another_rate(pose):
+    """pace_fps: the file played at 30 fps (a camera-like source): timestamps 1/30 s apart,
+    frames paced at that rate; a bad rate is a config error."""
+    src = VideoSource(str(need(TAIJI)), max_frames=6, estimator=pose, pace_fps=30.0)
+    src.setup()
+    t = time.monotonic()
+    frames = list(src.frames())
+    assert src.fps == 30.0 and len(frames) == 6
+    assert np.diff([f.t_ns for f in frames]).tolist() == [33_333_333, 33_333_334, 33_333_333, 33_333_333, 33_333_334]
+    assert time.monotonic() - t >= 5 / 30.0 - 0.01
+    with pytest.raises(ConfigError, match="pace_fps"):
+        VideoSource(str(TAIJI), pace_fps=-1.0)
 
 
 def test_missing_and_corrupt_video_raise_source_error(tmp_path):
