@@ -3,7 +3,7 @@
     planted run GRAPH.toml [--fast] [--mode M] [--param node.key=value ...]
     planted run --source SPEC --sink SPEC [--sink SPEC ...] [--fast] [--fps N]
                 [--mode direct|threads|processes] [--lag L] [--foot-lock MODE] [--param ...]
-                [--camera FILE[:NAME] [--camera-floor [Z_M]]] [--quality live|replay]
+                [--camera FILE[:NAME] [--camera-floor [Z_M]]] [--quality live|replay] [--people N]
 Exit status: 0 ok, 1 error, 2 usage, 3 input rejected, 4 frames lost, 130 interrupted.
 """
 from __future__ import annotations
@@ -17,6 +17,7 @@ import threading
 from planted.nodes.recon import QUALITY
 from planted.stream import graphs
 from planted.stream.errors import ConfigError, UsageError
+from planted.stream.people import MAX_PEOPLE
 from planted.stream.runner import run_graph, stop_signals
 
 log = logging.getLogger("planted")
@@ -55,6 +56,9 @@ def configure(p) -> None:
     p.add_argument("--person", type=_number(0, 1000, int), metavar="N",
                    help="the performer: the N-th most prominent person (default 0; camera and "
                         "openpose sources; docs/pose.md)")
+    p.add_argument("--people", type=_number(1, MAX_PEOPLE, int), default=1, metavar="N",
+                   help="capture up to N people at once, each with its own track, clean-up, contacts and "
+                        "reconstruction; BVH one file per track, VMC one port per slot (default 1; docs/people.md)")
     add_camera_options(p)
     p.add_argument("--quality", choices=tuple(QUALITY), default="live",
                    help="live (default: no look-ahead) or replay (recordings: the centred contact model and "
@@ -124,6 +128,9 @@ def build(args) -> graphs.Graph:
     if args.graph:
         if args.source or args.sink:
             raise UsageError("give a graph file or --source/--sink, not both")
+        if getattr(args, "people", 1) > 1:
+            raise UsageError("--people is for --source/--sink; in a graph file set the source's people "
+                             "and per_track = true on the stages (docs/people.md)")
         g = graphs.load(args.graph)
         for node, p in QUALITY[quality].items():
             if node not in g.nodes:
@@ -159,7 +166,7 @@ def build(args) -> graphs.Graph:
             kind, _ = split_spec(args.source, SOURCES, "source")
             for node, p in camera_params(args.camera, args.camera_floor, SOURCES[kind]).items():
                 merged.setdefault(node, {}).update(p)
-        g = graphs.standard_graph(args.source, args.sink, merged)
+        g = graphs.standard_graph(args.source, args.sink, merged, people=getattr(args, "people", 1))
     if args.transport:
         g.runtime.transport = args.transport
     if args.stats_every is not None:
@@ -172,7 +179,7 @@ def describe(g: graphs.Graph, mode: str, fast: bool) -> str:
     for n, s in g.nodes.items():
         src = f" <- {', '.join(s.inputs)}" if s.inputs else ""
         arg = f" ({s.spec})" if s.spec else ""
-        lines.append(f"  {n}: {s.cls}{arg}{src}")
+        lines.append(f"  {n}: {s.cls}{arg}{src}{'  [one per track]' if s.per_track else ''}")
     return "\n".join(lines)
 
 

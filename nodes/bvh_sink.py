@@ -167,6 +167,13 @@ class BvhSink(FileSink):
             raise ConfigError(f"bvh:{arg}: the file name must end in .bvh or .bvh.gz")
         return cls(arg, **params)
 
+    @staticmethod
+    def per_track_spec(arg: str, track: int, slot: int) -> str:
+        """--people N: one file per track, OUT.trackID.bvh beside OUT.bvh (stream/people.py)."""
+        p = Path(arg)
+        stem, ext = (p.name[:-7], ".bvh.gz") if p.name.endswith(".bvh.gz") else (p.stem, p.suffix)
+        return str(p.with_name(f"{stem}.track{track}{ext}"))
+
     def setup(self) -> None:
         if self.restart_count > 0 and self.spool_path.is_file():
             n = self._load_spool()

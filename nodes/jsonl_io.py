@@ -32,6 +32,7 @@ from planted.stream.errors import BadMessage, ConfigError, SourceError
 from planted.stream.layout import FOOT_POINTS, LAYOUTS, to_body25
 from planted.stream.messages import DTYPES, INT64, MAX_ARRAYS, Camera, Frame, make_camera, validate
 from planted.stream.options import REQUIRED, RunOptions, option
+from planted.stream.people import is_people_frame, unpack
 from planted.stream.recording import paced
 
 log = logging.getLogger("planted")
@@ -455,7 +456,9 @@ class JsonlSink(FileSink):
     def write(self, frame: Frame) -> None:
         self._open()
         try:
-            line = frame_line(frame)
+            # several people (stream/people.py): one line per person, each with its meta.track
+            people = unpack(frame) if is_people_frame(frame) and frame.meta["tracks"] else [frame]
+            line = "\n".join(frame_line(p) for p in people)
         except (TypeError, ValueError) as e:        # meta that JSON cannot hold
             self.reject(f"{self.path} #{frame.frame}", f"not written: {e}")
             return

@@ -25,6 +25,7 @@ from planted.nodes.base import FileSink, Source
 from planted.stream.errors import ConfigError, SourceError
 from planted.stream.messages import Frame
 from planted.stream.options import REQUIRED, RunOptions, option
+from planted.stream.people import is_people_frame, unpack
 from planted.stream.recording import (ReadReport, Recorder, iter_records, next_continuation, paced, read_recording,
                                      recording_parts,
                               scan)
@@ -105,10 +106,12 @@ class McapSink(FileSink):
     def write(self, frame: Frame) -> None:
         self.setup()
         topic = self.topic or frame.meta.get("topic") or "frames"
-        try:
-            self._rec.write(frame, topic)
-        except (TypeError, ValueError) as e:        # meta that JSON cannot hold, NaN
-            self.reject(f"{self.path} {topic} #{frame.frame}", f"not recorded: {e}")
+        # several people (stream/people.py): one message per person, each with its meta.track
+        for person in (unpack(frame) if is_people_frame(frame) and frame.meta["tracks"] else [frame]):
+            try:
+                self._rec.write(person, topic)
+            except (TypeError, ValueError) as e:        # meta that JSON cannot hold, NaN
+                self.reject(f"{self.path} {topic} #{frame.frame}", f"not recorded: {e}")
 
     def teardown(self) -> None:
         if self._rec is not None:

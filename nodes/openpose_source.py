@@ -40,7 +40,9 @@ from typing import Iterator
 import numpy as np
 
 from planted.nodes.base import Source
-from planted.nodes.tracking import Tracker, max_lost_s_option, max_speed_option, plan_performer, plan_states
+from planted.nodes.tracking import (Crowd, Tracker, max_lost_s_option, max_speed_option, people_option,
+                                    plan_performer, plan_states)
+from planted.stream.people import MAX_PEOPLE, pack
 from planted.stream.errors import BadMessage, ConfigError, SourceError
 from planted.stream.layout import K25, to_body25
 from planted.stream.messages import INT64, Camera, Frame, empty_keypoints, make_camera
@@ -182,13 +184,16 @@ class OpenPoseOptions:
                             "(largest, most central, most confident), 1 the next, ...")
     max_speed: float = max_speed_option()
     max_lost_s: float = max_lost_s_option()
+    people: int = people_option()
 
 
 class OpenPoseSource(Source):
     """dir -- folder of OpenPose JSON; fps -- frame rate for t_ns (default 30); layout --
     BODY_25 | BODY_25B | auto; width, height (+ fx, fy, cx, cy or hfov_deg) -- the camera;
     person, max_speed, max_lost_s -- who the performer is and how tracks are kept
-    (nodes/tracking.py); fast -- no pacing (lossless replay)."""
+    (nodes/tracking.py); people -- N > 1: every frame is a people frame (stream/people.py) of
+    up to N tracks (nodes/tracking.py Crowd, ranked by the take's summed prominence);
+    fast -- no pacing (lossless replay)."""
     Options = OpenPoseOptions
     emits = ("keypoints2d",)
 
@@ -196,7 +201,7 @@ class OpenPoseSource(Source):
                  height: int | None = None, fx: float | None = None, fy: float | None = None,
                  cx: float | None = None, cy: float | None = None, hfov_deg: float = 60.0,
                  person: int = 0, max_speed: float = 6.0, max_lost_s: float = 1.0,
-                 fast: bool = False):
+                 people: int = 1, fast: bool = False):
         super().__init__()
         if type(fps) not in (int, float) or not (math.isfinite(fps) and 1e-3 <= fps <= 1e6):
             raise ConfigError(f"openpose: fps must be a number in [0.001, 1e6], not {fps!r}")
@@ -224,6 +229,9 @@ class OpenPoseSource(Source):
             except BadMessage as e:
                 raise ConfigError(str(e)) from None
         self.person, self.max_speed, self.max_lost_s = person, float(max_speed), float(max_lost_s)
+        if type(people) is not int or not 1 <= people <= MAX_PEOPLE:
+            raise ConfigError(f"openpose: people must be an integer in [1, {MAX_PEOPLE}], not {people!r}")
+        self.people = people
 
     @classmethod
     def from_spec(cls, arg: str, run: RunOptions = RunOptions(), **params) -> "OpenPoseSource":
@@ -281,6 +289,11 @@ class OpenPoseSource(Source):
         tracker = Tracker(self.fps, self.max_speed, self.max_lost_s, wh)
         ids = [tracker.update(people or []) for people, _ in read]
         totals = {t.id: t.prominence for t in [*tracker.tracks.values(), *tracker.ended]}
+        if self.people > 1:
+            self.tracks = len(totals)
+            yield from paced(self._people_frames(files, read, ids, totals, tracker, layout, source),
+                             self.fast, start_ns=getattr(self, "start_at_ns", 0))
+            return
         want = plan_performer(ids, totals, self.person)
         states = plan_states(ids, want)
         self.tracks = len(totals)
@@ -304,3 +317,35 @@ class OpenPoseSource(Source):
                 yield Frame(frame=i, t_ns=round(i * 1e9 / self.fps), source=source, camera=self.camera,
                             arrays={"keypoints2d": kp}, meta=meta)
         yield from paced(gen(), self.fast, start_ns=getattr(self, "start_at_ns", 0))
+
+    def _people_frames(self, files, read, ids, totals, tracker, layout, source) -> Iterator[Frame]:
+        """--people N: one people frame per file, up to N tracks, each alive from its first to
+        its last sighting (the whole take is known: no track is held past its last frame)."""
+        last = {}
+        for f, row in enumerate(ids):
+            for t in row:
+                if t is not None:
+                    last[t] = f
+        crowd = Crowd(tracker, self.people, rank=totals)
+        for i, (path, (people, bad)) in enumerate(zip(files, read)):
+            meta = {"file": path.name, "people": 0, "detector_layout": layout}
+            if people is None:
+                self.reject(str(path), bad[0])
+                meta["rejected"] = True
+                people = []
+            else:
+                for why in bad:
+                    self.reject(str(path), why)
+                meta["people"] = len(people)
+            alive = {t for t, end in last.items() if end >= i and t not in crowd.given_up}
+            alive = {t for t in alive if t in ids[i] or t in crowd.slots}
+            persons = []
+            for slot, track, k, state in crowd.assign(ids[i], people, alive):
+                kp = empty_keypoints()
+                if k is not None:
+                    kp = to_body25(people[k], layout) if layout != "BODY_25" else people[k]
+                self.counters[f"tracking_{state}"] += 1
+                persons.append(Frame(i, 0, arrays={"keypoints2d": kp},
+                                     meta={**meta, "tracking": state, "track": track, "slot": slot}))
+            base = Frame(frame=i, t_ns=round(i * 1e9 / self.fps), source=source, camera=self.camera)
+            yield pack(base, persons)

@@ -267,3 +267,61 @@ def max_lost_s_option():
     """The `max_lost_s` option of every source that tracks people."""
     return option(1.0, "tracking: a person missed this long ends their track (the performer is "
                        "given up; back later: a new id)", "s")
+
+
+class Crowd:
+    """Up to `n` people at once (`--people N`), on top of a Tracker: each chosen track holds a
+    slot 0..n-1 until its track ends; a free slot goes to the most prominent person of the frame
+    not yet chosen (`rank`: track id -> a score that wins over the frame's prominence, e.g. the
+    take's summed prominence when the whole take is known). A chosen track that misses a frame is
+    `lost` in it (no keypoints), `reacquired` when back; a track given up is never chosen again.
+
+    step(people) -> [(slot, track id, index into people or None, state)] in slot order.
+    """
+
+    def __init__(self, tracker: Tracker, n: int, rank: dict | None = None):
+        self.tracker, self.n, self.rank = tracker, int(n), rank
+        self.slots: dict[int, int] = {}              # track id -> slot
+        self.missed: set[int] = set()                # chosen tracks lost in the last frame
+        self.given_up: set[int] = set()
+
+    def step(self, people: list[np.ndarray]) -> list[tuple[int, int, int | None, str]]:
+        ids = self.tracker.update(people)
+        return self.assign(ids, people, set(self.tracker.tracks))
+
+    def assign(self, ids: list[int | None], people: list[np.ndarray],
+               alive: set[int]) -> list[tuple[int, int, int | None, str]]:
+        """ids: the track of each person of the frame; alive: the tracks not ended yet."""
+        for t in [t for t in self.slots if t not in alive]:
+            del self.slots[t]
+            self.missed.discard(t)
+            self.given_up.add(t)
+        new = set()
+        free = sorted(set(range(self.n)) - set(self.slots.values()))
+        if free:
+            cand = [i for i, t in enumerate(ids) if t is not None and t not in self.slots
+                    and t not in self.given_up]
+            wh = self.tracker.image_wh
+            cand.sort(key=lambda i: (self.rank.get(ids[i], 0.0) if self.rank else 0.0,
+                                     prominence(people[i], wh)), reverse=True)
+            for i in cand[:len(free)]:
+                self.slots[ids[i]] = free.pop(0)
+                new.add(ids[i])
+        out = []
+        for t, slot in sorted(self.slots.items(), key=lambda ts: ts[1]):
+            if t in new:
+                out.append((slot, t, ids.index(t), "new"))
+            elif t in ids:
+                out.append((slot, t, ids.index(t), "reacquired" if t in self.missed else "tracked"))
+                self.missed.discard(t)
+            else:
+                out.append((slot, t, None, "lost"))
+                self.missed.add(t)
+        return out
+
+
+def people_option():
+    """The `people` option of every source that can find several people."""
+    return option(1, "how many people to capture at once (--people N): each gets its own track, "
+                     "clean-up, contacts and reconstruction (docs/people.md); 1: the performer alone",
+                  "people")

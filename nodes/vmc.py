@@ -222,6 +222,14 @@ class VmcSink(Sink):
             raise ConfigError(f"vmc:{arg}: port {port} out of range")
         return cls(host, port, **params)
 
+    @staticmethod
+    def per_track_spec(arg: str, track: int, slot: int) -> str:
+        """--people N: the person in slot S (0..N-1) goes to PORT + S, consecutive ports from
+        the one given (stream/people.py); a slot keeps its port while its track lives."""
+        h, _, p = arg.rpartition(":") if arg else ("", "", "")
+        port = int(p) if p.strip().isdigit() else DEFAULT_PORT
+        return f"{h or DEFAULT_HOST}:{port + slot}"
+
     def setup(self) -> None:
         try:
             self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -15,11 +15,12 @@ import time
 import numpy as np
 
 from planted.stream.layout import INDEX
+from planted.stream.people import is_people_frame, unpack
 
 from .camera import OrbitCamera
 from .overlay import draw_text, overlay_lines
 from .pose import pose_from_frame
-from .scene import FootTrails, Scene
+from .scene import FootTrails, Scene, track_rgb
 
 log = logging.getLogger("planted")
 
@@ -135,6 +136,8 @@ class RenderLoop(threading.Thread):
                 "dropped": self.dropped, "rendered": self.rendered}
 
     def draw(self, scene: Scene, frame, new: bool) -> np.ndarray:
+        if is_people_frame(frame):
+            return self.draw_people(scene, frame, new)
         view = pose_from_frame(frame)
         if new:
             if view.present.any():
@@ -145,6 +148,24 @@ class RenderLoop(threading.Thread):
         img = scene.render(view, self.camera, self.trails)
         st = self.stats()
         st["what"] = view.what
+        return draw_text(img, overlay_lines(frame, st))
+
+    def draw_people(self, scene: Scene, frame, new: bool) -> np.ndarray:
+        """--people N (stream/people.py): everyone, a colour per track; the camera frames them
+        all; foot trails follow the person in slot 0."""
+        persons = unpack(frame)
+        views = [(pose_from_frame(p), track_rgb(p.meta.get("track", 0))) for p in persons]
+        if new:
+            pts = [v.points_m[v.present] for v, _ in views if v.present.any()]
+            if pts:
+                allp = np.concatenate(pts)
+                self.camera.frame(allp, allp.mean(0))
+            first = views[0][0] if views else None
+            if first is not None and first.present.any() and persons[0].meta.get("slot", 0) == 0:
+                self.trails.push(first.feet_m, first.feet_present, first.contact, frame.t_ns)
+        img = scene.render(None, self.camera, self.trails, more=views)
+        st = self.stats()
+        st["what"] = ",".join(sorted({v.what for v, _ in views})) or "none"
         return draw_text(img, overlay_lines(frame, st))
 
     def run(self) -> None:

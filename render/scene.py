@@ -22,6 +22,15 @@ from .pose import PoseView, bone_segments, joint_sides
 HERE = Path(__file__).resolve().parent
 GREEN, RED, GREY = (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.6, 0.6, 0.6)
 SIDE_RGB = np.array([(0.80, 0.80, 0.80), (0.30, 0.55, 1.00), (1.00, 0.55, 0.20)])
+# --people N: one colour per track (id modulo 6), its left side a shade lighter than its right
+TRACK_RGB = np.array([(0.95, 0.85, 0.25), (0.35, 0.85, 0.95), (0.95, 0.40, 0.75),
+                      (0.55, 0.95, 0.45), (0.70, 0.55, 1.00), (1.00, 0.60, 0.35)])
+
+
+def track_rgb(track: int) -> np.ndarray:
+    """(3, 3) side colours (centre, left, right) of a track: its colour, lighter on the left."""
+    c = TRACK_RGB[int(track) % len(TRACK_RGB)]
+    return np.stack([c, 0.6 * c + 0.4, 0.8 * c])
 BACKGROUND = (0.11, 0.12, 0.14)
 MAX_CYLINDERS = 1024
 MAX_SPHERES = 128
@@ -151,19 +160,22 @@ class Scene:
         self._depth_test = moderngl.DEPTH_TEST
         self._lines = moderngl.LINES
 
-    def instances(self, view: PoseView | None, trails: FootTrails | None):
-        """Per-instance float32 rows: cylinders (C, 11) = a, b, radius, rgba; spheres (S, 8)."""
+    def instances(self, view: PoseView | None, trails: FootTrails | None, more=()):
+        """Per-instance float32 rows: cylinders (C, 11) = a, b, radius, rgba; spheres (S, 8).
+        more -- further people: [(PoseView, (3, 3) side colours)] (track_rgb)."""
         cyl, sph = [], []
         if trails is not None:
             a, b, c = trails.segments()
             col = np.array([[0.5, 0.5, 0.5], [0.8, 0.2, 0.15], [0.1, 0.7, 0.2]])[c + 1]
             cyl.append(np.c_[a, b, np.full(len(a), TRAIL_RADIUS_M), col, np.zeros(len(a))])
-        if view is not None and view.present.any():
+        for view, rgb in [(view, SIDE_RGB), *more]:
+            if view is None or not view.present.any():
+                continue
             a, b, side = bone_segments(view)
-            cyl.append(np.c_[a, b, np.full(len(a), BONE_RADIUS_M), SIDE_RGB[side], np.zeros(len(a))])
+            cyl.append(np.c_[a, b, np.full(len(a), BONE_RADIUS_M), rgb[side], np.zeros(len(a))])
             j = np.flatnonzero(view.present & _NOT_FOOT)
             sph.append(np.c_[view.points_m[j], np.full(len(j), JOINT_RADIUS_M),
-                             SIDE_RGB[joint_sides()[j]], np.zeros(len(j))])
+                             rgb[joint_sides()[j]], np.zeros(len(j))])
             fp = view.feet_present
             if view.contact is None:
                 col = np.tile(GREY, (4, 1))
@@ -175,13 +187,14 @@ class Scene:
         return cyl[:MAX_CYLINDERS], sph[:MAX_SPHERES]
 
     def render(self, view: PoseView | None, camera: OrbitCamera,
-               trails: FootTrails | None = None) -> np.ndarray:
-        """Draw one frame; returns self.image (H, W, 3) uint8 BGR, overwritten by the next call."""
+               trails: FootTrails | None = None, more=()) -> np.ndarray:
+        """Draw one frame; returns self.image (H, W, 3) uint8 BGR, overwritten by the next call.
+        more -- further people, as in instances()."""
         ctx = self.ctx
         vp = (FLIP_Y @ camera.view_proj(self.width, self.height)).T.astype("f4").tobytes()
         for prog in (self.cyl_prog, self.sph_prog, self.line_prog):
             prog["u_view_proj"].write(vp)
-        cyl, sph = self.instances(view, trails)
+        cyl, sph = self.instances(view, trails, more)
         self.fbo.use()
         ctx.enable(self._depth_test)
         ctx.clear(*BACKGROUND[::-1], 1.0)        # BGR like the shaders

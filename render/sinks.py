@@ -26,8 +26,10 @@ import numpy as np
 from planted.nodes.base import FileSink, Sink
 from planted.stream.errors import ConfigError
 from planted.stream.options import REQUIRED, RunOptions, option
+from planted.stream.people import is_people_frame, unpack
 
 from .loop import RenderLoop
+from .scene import track_rgb
 
 log = logging.getLogger("planted")
 DEFAULT_FPS = 30.0          # a video sink's rate when the stream cannot tell (one frame, no clock)
@@ -277,11 +279,15 @@ class VideoSink(FileSink, RenderSink):
         self._video[2] = frame.frame + 1
         if not ok:
             return None
-        kp = frame.get("keypoints2d")
-        if kp is not None:
+        for person in unpack(frame):                 # everyone, in their track's colour (--people N)
+            kp = person.get("keypoints2d")
+            if kp is None:
+                continue
+            bgr = (0, 220, 255) if not is_people_frame(frame) else \
+                tuple(int(255 * v) for v in track_rgb(person.meta.get("track", 0))[0][::-1])
             for x, y, c in kp:
                 if c > 0:
-                    cv2.circle(img, (int(x), int(y)), 4, (0, 220, 255), -1, cv2.LINE_AA)
+                    cv2.circle(img, (int(x), int(y)), 4, bgr, -1, cv2.LINE_AA)
         h = self.height
         return cv2.resize(img, (max(1, round(img.shape[1] * h / img.shape[0])), h))
 

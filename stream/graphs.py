@@ -11,6 +11,7 @@
     class = "planted.nodes.cleanup:CleanupNode"
     inputs = ["source"]              # topics; a node's output topic is its name
     params = { max_gap = 3 }         # keyword arguments of the class
+    per_track = true                 # optional: one instance per person (stream/people.py)
 
 Unknown keys get the closest known name as a hint; unknown topics and cycles are errors.
 """
@@ -32,7 +33,7 @@ log = logging.getLogger("planted")
 MODES = ("direct", "threads", "processes")
 FLOWS = ("fast", "live")
 TOP_KEYS = ("name", "description", "runtime", "nodes")
-NODE_KEYS = ("class", "params", "inputs", "spec")
+NODE_KEYS = ("class", "params", "inputs", "spec", "per_track")
 RUNTIME_KEYS = {"mode": str, "flow": str, "transport": str, "host": str, "remote": bool,
                 "curve": (bool, str), "hwm": int, "stats_every_s": (int, float),
                 "max_restarts": int, "heartbeat_timeout_s": (int, float)}
@@ -60,16 +61,19 @@ class NodeSpec:
     params: dict = field(default_factory=dict)
     inputs: list = field(default_factory=list)
     spec: str | None = None
+    per_track: bool = False                    # one instance per person track (stream/people.py)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "cls": self.cls, "params": self.params,
-                "inputs": self.inputs, "spec": self.spec}
+                "inputs": self.inputs, "spec": self.spec, "per_track": self.per_track}
 
     def build(self, run: RunOptions | None = None):
         """The node object, built in the process that runs it: `Class.from_spec(spec, run,
         **params)` for an endpoint spec, else `Class(**params)` (run-wide options reach
         only from_spec, never a node's own parameters)."""
         klass = load_class(self.cls)
+        if self.per_track:
+            return self._per_track(klass, run)
         try:
             if self.spec is not None:
                 node = klass.from_spec(self.spec, run or RunOptions(), **self.params)
@@ -77,6 +81,19 @@ class NodeSpec:
                 node = klass(**self.params)
         except TypeError as e:
             raise ConfigError(f"{self.cls}: {e}") from None
+        node.name = self.name
+        return node
+
+    def _per_track(self, klass, run: RunOptions | None):
+        """A PerTrack of this node: one instance per track; a sink with `per_track_spec`
+        (bvh: a file per track, vmc: a port per slot) gets its spec made per track."""
+        from .people import PerTrack
+        hook = getattr(klass, "per_track_spec", None)
+
+        def make(track: int, slot: int):
+            spec = self.spec if self.spec is None or hook is None else hook(self.spec, track, slot)
+            return NodeSpec(self.name, self.cls, self.params, self.inputs, spec).build(run)
+        node = PerTrack(make, sink=callable(getattr(klass, "write", None)))   # a Sink: route only
         node.name = self.name
         return node
 
@@ -176,7 +193,10 @@ def from_dict(data: dict, where: str = "graph", check_classes: bool = True) -> G
             raise ConfigError(f"{w}: params must be a table")
         if spec is not None and not isinstance(spec, str):
             raise ConfigError(f"{w}: spec must be a string")
-        nodes[name] = NodeSpec(name, cls, dict(params), list(inputs), spec)
+        per_track = t.get("per_track", False)
+        if not isinstance(per_track, bool) or (per_track and not inputs):
+            raise ConfigError(f"{w}: per_track must be true or false, and only for a node with inputs")
+        nodes[name] = NodeSpec(name, cls, dict(params), list(inputs), spec, per_track)
     for name, s in nodes.items():
         for topic in s.inputs:
             if topic not in nodes:
@@ -226,15 +246,24 @@ def parse_value(text: str):
 
 
 def standard_graph(source: str, sinks: list[str], params: dict | None = None,
-                   stages=STAGES, runtime: RuntimeOptions | None = None) -> Graph:
+                   stages=STAGES, runtime: RuntimeOptions | None = None, people: int = 1) -> Graph:
     """source -> the STAGES -> every sink.
-    params: node name ("source", a stage, a sink's name) -> {key: value}."""
+    params: node name ("source", a stage, a sink's name) -> {key: value}.
+    people > 1: the source finds up to that many people (its `people` option), every stage
+    keeps one instance per track, and so does every sink with `per_track_spec` (BVH, VMC);
+    people frames travel as one message per frame (stream/people.py)."""
     params = {k: dict(v) for k, v in (params or {}).items()}
     kind, arg = split_spec(source, SOURCES, "source")
+    if people > 1:
+        if not hasattr(load_class(SOURCES[kind]).Options, "people"):
+            raise ConfigError(f"--people {people}: the {kind} source finds one person; several "
+                              "people come from video:, webcam:, oakd and openpose:")
+        params.setdefault("source", {})["people"] = people
+    many = people > 1
     nodes = {"source": NodeSpec("source", SOURCES[kind], params.pop("source", {}), [], arg)}
     prev = "source"
     for name, cls in stages:
-        nodes[name] = NodeSpec(name, cls, params.pop(name, {}), [prev])
+        nodes[name] = NodeSpec(name, cls, params.pop(name, {}), [prev], per_track=many)
         prev = name
     if not sinks:
         raise ConfigError("no --sink given")
@@ -243,13 +272,15 @@ def standard_graph(source: str, sinks: list[str], params: dict | None = None,
         name, i = kind, 2
         while name in nodes:
             name, i = f"{kind}{i}", i + 1
-        nodes[name] = NodeSpec(name, SINKS[kind], params.pop(name, {}), [prev], arg)
+        per = many and hasattr(load_class(SINKS[kind]), "per_track_spec")
+        nodes[name] = NodeSpec(name, SINKS[kind], params.pop(name, {}), [prev], arg, per)
     for name, p in params.items():
         if p:
             raise ConfigError(f"--param {name}.{next(iter(p))}: no node {name!r}{_hint(name, nodes)}; "
                               f"nodes: {', '.join(nodes)}")
-    data = {"nodes": {n: {k: v for k, v in (("class", s.cls), ("params", s.params),
-                                             ("inputs", s.inputs), ("spec", s.spec)) if v is not None}
+    data = {"nodes": {n: {k: v for k, v in (("class", s.cls), ("params", s.params), ("inputs", s.inputs),
+                                             ("spec", s.spec), ("per_track", s.per_track or None))
+                          if v is not None}
                       for n, s in nodes.items()}}
     g = from_dict(data, "standard graph")
     g.runtime = runtime or RuntimeOptions()

@@ -40,7 +40,7 @@ from .layout import K25, LAYOUTS
 
 SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024     # the runtime also sets ZMQ_MAXMSGSIZE to this
-MAX_ARRAYS = 32
+MAX_ARRAYS = 256             # a people frame holds about 8 per person (stream/people.py)
 MAX_HOPS = 256
 MAX_NAME = 1024               # characters of a source id, a hop's node name
 MAX_META_DEPTH = 8

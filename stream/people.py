@@ -1,0 +1,209 @@
+"""Several people in one frame (`--people N`): how they travel, and one node per track.
+
+A frame with several people is ONE message (so the runtime's rules stay as they are: one
+message per frame index, loss counted by index jumps, live flow keeping the newest frame per
+link, a restart de-duplicating by index). Such a "people frame" carries
+    meta["tracks"]   [track id per slot]: the people of this frame, in slot order
+    meta["persons"]  [meta dict per slot]: each person's own meta (track, tracking, slot, ...)
+    arrays "NAME.I"  person I's array NAME (keypoints2d.0, joints.1, ...)
+and nothing else person-specific. A frame without meta["tracks"] (N = 1, the default) is an
+ordinary single-person frame and is never touched here. `unpack` gives the people as ordinary
+single-person frames, `pack` builds a people frame from them.
+
+`PerTrack` is the runtime's demultiplexer: it wraps a stage (or a sink that writes one output
+per person) and keeps one instance of the same node class per track id, built on the track's
+first frame and flushed + torn down on the first frame the track is no longer in (the sources
+give a track up after max_lost_s, and its id never comes back). The node classes never learn
+that they share a process: each instance sees a plain single-person stream.
+
+Outputs of the per-track instances are merged back by frame index, in order: frame f leaves
+once every person it held has given its output for f, or has passed f (a node that drops a
+frame), or has ended. So a stage with lag (recon `--lag`, replay quality) holds the people
+frame as long as its slowest person.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass, field
+
+from .messages import Frame
+
+log = logging.getLogger("planted")
+
+TRACKS, PERSONS = "tracks", "persons"
+MAX_PEOPLE = 16                     # --people at most (8 arrays a person: messages.MAX_ARRAYS)
+
+
+def is_people_frame(f: Frame) -> bool:
+    return TRACKS in f.meta
+
+
+def unpack(f: Frame) -> list[Frame]:
+    """A people frame -> one single-person Frame per slot (arrays shared, not copied); an
+    ordinary frame -> [f]. Each person's frame keeps the frame's index, clock, camera and hops,
+    and the link's meta["topic"]."""
+    if TRACKS not in f.meta:
+        return [f]
+    persons = f.meta.get(PERSONS) or [{} for _ in f.meta[TRACKS]]
+    arrays: list[dict] = [{} for _ in persons]
+    for name, a in f.arrays.items():
+        base, _, slot = name.rpartition(".")
+        if base and slot.isdigit() and int(slot) < len(arrays):
+            arrays[int(slot)][base] = a
+    topic = f.meta.get("topic")
+    out = []
+    for i, m in enumerate(persons):
+        meta = dict(m)
+        if topic is not None:
+            meta["topic"] = topic
+        out.append(Frame(f.frame, f.t_ns, f.source, f.layout, f.camera, list(f.hops), arrays[i], meta))
+    return out
+
+
+def pack(base: Frame, persons: list[Frame]) -> Frame:
+    """One people frame of `persons` (single-person frames of one frame index), with the
+    index, clock, source, layout, camera and hops of `base` (the camera of the first person
+    when it has one: a stage may have changed it)."""
+    meta = {k: v for k, v in base.meta.items() if k not in (TRACKS, PERSONS, "topic")}
+    meta[TRACKS] = [int(p.meta.get("track", -1)) for p in persons]
+    meta[PERSONS] = [{k: v for k, v in p.meta.items() if k != "topic"} for p in persons]
+    arrays = {f"{name}.{i}": a for i, p in enumerate(persons) for name, a in p.arrays.items()}
+    camera = next((p.camera for p in persons if p.camera is not None), base.camera)
+    return Frame(base.frame, base.t_ns, base.source, base.layout, camera, list(base.hops), arrays, meta)
+
+
+def person_tracks(f: Frame) -> list[int]:
+    """The track id of each person a frame holds (an ordinary frame: its meta["track"])."""
+    if TRACKS in f.meta:
+        return list(f.meta[TRACKS])
+    return [int(f.meta.get("track", -1))]
+
+
+@dataclass
+class _Pending:
+    base: Frame                         # the input frame, arrays dropped
+    expect: set                         # track ids still owed an output for this index
+    got: dict = field(default_factory=dict)   # track id -> its output Frame
+
+
+class PerTrack:
+    """One `make(track, slot)` node per track id, behind one node interface (nodes/base.py).
+
+    make -- builds an inner node (not set up yet) for a track; slot is the person's
+    meta["slot"] (0..N-1, stable while the track lives: VMC ports, colours).
+    sink -- the inner nodes are sinks: route only, nothing to merge."""
+
+    def __init__(self, make, sink: bool = False):
+        self.make, self.sink = make, sink
+        self.name = ""
+        self.restart_count = 0
+        self.nodes: dict[int, object] = {}
+        self._own: collections.Counter = collections.Counter()
+        self._ended: collections.Counter = collections.Counter()
+        self.pending: dict[int, _Pending] = {}
+        self.last_out: dict[int, int] = {}      # track -> highest frame index it emitted
+
+    # --- the node interface -----------------------------------------------------------
+    @property
+    def counters(self) -> collections.Counter:
+        """Own counts, every live instance's and those of the instances already ended."""
+        total = self._own + self._ended
+        for n in self.nodes.values():
+            total.update(n.counters)
+        total["tracks"] = self._own["tracks"]
+        return total
+
+    @counters.setter
+    def counters(self, value) -> None:
+        self._own = collections.Counter(value)
+
+    def setup(self) -> None:
+        pass                                    # instances are set up as their tracks appear
+
+    def reject(self, where: str, why: str) -> None:
+        self._own["rejected"] += 1
+        log.warning("rejected: %s: %s", where, why)
+
+    def process(self, frame: Frame) -> list[Frame]:
+        persons = unpack(frame)
+        tracks = person_tracks(frame)
+        for t in [t for t in self.nodes if t not in tracks]:
+            self._end(t)                        # gone from the frame: the source gave it up
+        if not self.sink:
+            self.pending[frame.frame] = _Pending(Frame(frame.frame, frame.t_ns, frame.source, frame.layout,
+                                                       frame.camera, list(frame.hops), {}, {
+                                                           k: v for k, v in frame.meta.items()
+                                                           if k not in (TRACKS, PERSONS)}), set(tracks))
+        for t, p in zip(tracks, persons):
+            node = self.nodes.get(t)
+            if node is None:
+                node = self._start(t, int(p.meta.get("slot", 0)))
+            self._took(t, node.process(p) or [])
+        return self._ready(final=False)
+
+    def flush(self) -> list[Frame]:
+        for t, node in self.nodes.items():
+            self._took(t, node.flush() or [])
+        return self._ready(final=True)
+
+    def reset(self) -> None:
+        for node in self.nodes.values():
+            node.reset()
+
+    def teardown(self) -> None:
+        for t in list(self.nodes):
+            node = self.nodes.pop(t)
+            try:
+                node.teardown()
+            finally:
+                self._ended.update(node.counters)
+
+    @property
+    def held_back(self) -> int:
+        return sum(getattr(n, "held_back", 0) for n in self.nodes.values())
+
+    # --- inside -------------------------------------------------------------------------
+    def _start(self, track: int, slot: int):
+        node = self.make(track, slot)
+        node.name = self.name
+        node.restart_count = self.restart_count
+        if hasattr(node, "frames"):
+            raise TypeError("PerTrack wraps stages and sinks, not sources")
+        node.setup()
+        self.nodes[track] = node
+        self._own["tracks"] += 1
+        return node
+
+    def _end(self, track: int) -> None:
+        node = self.nodes.pop(track)
+        try:
+            self._took(track, node.flush() or [])
+        finally:
+            node.teardown()
+            self._ended.update(node.counters)
+        self.last_out.pop(track, None)
+        for p in self.pending.values():
+            p.expect.discard(track)
+
+    def _took(self, track: int, outs: list[Frame]) -> None:
+        for o in outs:
+            p = self.pending.get(o.frame)
+            if p is None:                       # an index already sent on, or never seen
+                self._own["late_person_frames"] += 1
+                continue
+            p.got[track] = o
+            p.expect.discard(track)
+            self.last_out[track] = max(self.last_out.get(track, -1), o.frame)
+
+    def _ready(self, final: bool) -> list[Frame]:
+        out = []
+        for idx in sorted(self.pending):
+            p = self.pending[idx]
+            owed = {t for t in p.expect if self.last_out.get(t, -1) < idx}
+            if owed and not final:
+                break                           # in order: later frames wait for this one
+            del self.pending[idx]
+            persons = sorted(p.got.values(), key=lambda f: (f.meta.get("slot", 0), f.meta.get("track", -1)))
+            out.append(pack(p.base, persons))
+        return out
