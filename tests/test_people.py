@@ -1,0 +1,188 @@
+"""Several people at once (`--people N`, stream/people.py): people frames on the wire, one node
+per track with outputs merged in order, openpose:DIR with several people, a crossing without an
+identity switch, and N = 2 end to end through every sink (processes mode, real UDP)."""
+from __future__ import annotations
+
+import json
+import socket
+
+import cv2
+import numpy as np
+import pytest
+
+from planted.nodes.base import Node
+from planted.nodes.openpose_source import OpenPoseSource
+from planted.nodes.vmc import VmcDecoder
+from planted.offline.eval_tracking import crossing, hips_x, person
+from planted.stream import graphs
+from planted.stream.messages import Frame, decode, encode
+from planted.stream.people import PerTrack, pack, unpack
+from planted.stream.recording import read_recording
+from planted.stream.runner import run_graph
+
+
+def _person(i: int, track: int, slot: int, x: float) -> Frame:
+    return Frame(i, i * 33_000_000, arrays={"keypoints2d": person(x, 400)},
+                 meta={"track": track, "slot": slot, "tracking": "tracked"})
+
+
+def test_people_frame_round_trips_the_wire():
+    f = pack(Frame(7, 10, source="s"), [_person(7, 3, 0, 500), _person(7, 5, 1, 1200)])
+    g = decode(encode(f))
+    back = unpack(g)
+    assert g.meta["tracks"] == [3, 5] and [p.meta["track"] for p in back] == [3, 5]
+    assert [p.frame for p in back] == [7, 7]
+    np.testing.assert_array_equal(back[1]["keypoints2d"], f.arrays["keypoints2d.1"])
+    assert unpack(Frame(1, 0)) == [Frame(1, 0)]           # an ordinary frame is left alone
+
+
+class Delay(Node):
+    """Holds `k` frames back (a stage with lag), counts what it saw."""
+
+    def __init__(self, k: int):
+        super().__init__()
+        self.k, self.held = k, []
+
+    def process(self, frame):
+        self.counters["seen"] += 1
+        self.held.append(frame.copy(meta={**frame.meta, "by": id(self)}))
+        return [self.held.pop(0)] if len(self.held) > self.k else []
+
+    def flush(self):
+        out, self.held = self.held, []
+        return out
+
+
+def test_per_track_keeps_one_node_per_track_and_merges_in_order():
+    made = []
+
+    def make(track, slot):
+        made.append((track, slot))
+        return Delay(2 if track == 1 else 0)                 # track 1 lags two frames
+
+    pt = PerTrack(make)
+    out = []
+    for i in range(6):
+        people = [_person(i, 0, 0, 500)] + ([_person(i, 1, 1, 900)] if i < 4 else [])
+        out += pt.process(pack(Frame(i, i), people))
+    out += pt.flush()
+    assert made == [(0, 0), (1, 1)]
+    assert [f.frame for f in out] == list(range(6))           # in order, each once
+    assert [f.meta["tracks"] for f in out] == [[0, 1]] * 4 + [[0], [0]]
+    # each person's frames came from its own instance
+    assert len({p.meta["by"] for f in out for p in unpack(f) if p.meta["track"] == 0}) == 1
+    assert pt.counters["seen"] == 10 and pt.counters["tracks"] == 2
+    assert 1 not in pt.nodes                                 # track 1 ended at frame 4: flushed, torn down
+
+
+def _write(folder, seq):
+    folder.mkdir(parents=True, exist_ok=True)
+    for f, people in enumerate(seq):
+        doc = {"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": p.ravel().tolist()}
+                                          for p in people]}
+        (folder / f"take_{f:06d}_keypoints.json").write_text(json.dumps(doc))
+
+
+def test_openpose_source_reads_every_person_up_to_n(tmp_path):
+    rng = np.random.default_rng(0)
+    seq = [[person(400, 300, rng=rng), person(1000, 420, rng=rng), person(1600, 250, rng=rng)]
+           for _ in range(10)]
+    _write(tmp_path, seq)
+    frames = list(OpenPoseSource(str(tmp_path), people=2, width=1920, height=1080, fast=True).frames())
+    assert len(frames) == 10
+    for f in frames:
+        ps = unpack(f)
+        assert sorted(p.meta["slot"] for p in ps) == [0, 1]
+        assert all(p.meta["people"] == 3 for p in ps)
+    xs = {p.meta["track"]: hips_x(p["keypoints2d"]) for p in unpack(frames[-1])}
+    # the two most prominent over the take (largest and most central): the middle and the left one
+    assert sorted(round(x, -2) for x in xs.values()) == [400, 1000]
+    assert [s for p in unpack(frames[0]) for s in [p.meta["tracking"]]] == ["new", "new"]
+    assert {p.meta["tracking"] for f in frames[1:] for p in unpack(f)} == {"tracked"}
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_openpose_two_people_cross_without_identity_switch(tmp_path, seed):
+    """A walks right, B (nearer) walks left in front of A at frame 60 and leaves; both are
+    captured, each slot keeps its person: A's hips at 300 + 10 f, B's at 1900 - 25 (f - 20)."""
+    rng = np.random.default_rng(seed)
+    _write(tmp_path, crossing(rng, occlude=(0, 0)))
+    frames = list(OpenPoseSource(str(tmp_path), people=2, width=1920, height=1080, fast=True).frames())
+    who: dict[int, set] = {}
+    for i, f in enumerate(frames):
+        for p in unpack(f):
+            kp = p["keypoints2d"]
+            if kp[:, 2].any():
+                xa, xb, x = 300 + 10 * i, 1900 - 25 * (i - 20), hips_x(kp)
+                if abs(xa - xb) < 30:
+                    continue                                    # the hips overlap: either is right
+                name = "A" if abs(x - xa) < 15 else "B" if abs(x - xb) < 15 else "?"
+                who.setdefault(p.meta["track"], set()).add(name)
+    assert sorted(map(sorted, who.values())) == [["A"], ["B"]]      # two tracks, one person each
+
+
+def _free_port_pair() -> tuple[socket.socket, socket.socket]:
+    for _ in range(50):
+        a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        a.bind(("127.0.0.1", 0))
+        b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            b.bind(("127.0.0.1", a.getsockname()[1] + 1))
+            return a, b
+        except OSError:
+            a.close(), b.close()
+    raise RuntimeError("no two consecutive free UDP ports on 127.0.0.1")
+
+
+def _vmc_frames(sock: socket.socket) -> list:
+    sock.settimeout(0.2)
+    dec, out = VmcDecoder(), []
+    while True:
+        try:
+            out += dec.feed(sock.recv(65535))
+        except socket.timeout:
+            return out
+
+
+def test_two_people_end_to_end_through_every_sink(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 40
+    _write(tmp_path / "op", [[person(500 + 3 * f, 400, 880, rng), person(1400 - 3 * f, 450, 900, rng)]
+                             for f in range(n)])
+    out = tmp_path / "out"
+    a, b = _free_port_pair()
+    for s in (a, b):
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    try:
+        sinks = [f"jsonl:{out}/f.jsonl", f"mcap:{out}/s.mcap", f"bvh:{out}/m.bvh",
+                 f"vmc:127.0.0.1:{a.getsockname()[1]}", f"video:{out}/p.mp4"]
+        g = graphs.standard_graph(f"openpose:{tmp_path / 'op'}", sinks,
+                                  {"source": {"width": 1920, "height": 1080},
+                                   "video": {"width": 320, "height": 180}}, people=2)
+        assert [s.per_track for s in g.nodes.values()] == [False, True, True, True, False, False, True, True, False]
+        res = run_graph(g, "processes", True)
+        assert res.exit_code == 0, res.table()
+        got = {"A": _vmc_frames(a), "B": _vmc_frames(b)}
+    finally:
+        a.close(), b.close()
+    lines = [json.loads(x) for x in (out / "f.jsonl").read_text().splitlines()[1:]]
+    assert len(lines) == 2 * n and [x["frame"] for x in lines] == [i for i in range(n) for _ in (0, 1)]
+    tracks = {x["meta"]["track"] for x in lines}
+    assert len(tracks) == 2
+    # each track is one person all through: its reconstructed root moves one way, the other's the other
+    roots = {t: np.array([x["root"][:3] for x in lines if x["meta"]["track"] == t]) for t in tracks}
+    dx = sorted(np.sign(r[-1, 0] - r[0, 0]) for r in roots.values())
+    assert dx == [-1, 1], {t: r[[0, -1], 0] for t, r in roots.items()}
+    msgs = [m for m in read_recording(out / "s.mcap")]
+    assert len(msgs) == 2 * n
+    for t in tracks:
+        assert (out / f"m.track{t}.bvh").is_file()
+        text = (out / f"m.track{t}.bvh").read_text()
+        assert f"Frames: {n}" in text
+    assert len(got["A"]) == n and len(got["B"]) == n                # a port per slot, every frame
+    ra = np.array([f.root[0] for f in got["A"]])
+    rb = np.array([f.root[0] for f in got["B"]])
+    assert np.abs(ra - rb).max() > 0.1                              # two different people
+    cap = cv2.VideoCapture(str(out / "p.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
+    cap.release()
