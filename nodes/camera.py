@@ -26,10 +26,12 @@ import numpy as np
 
 from planted.nodes.base import Source
 from planted.nodes.pose import BlazePose, PoseResult
-from planted.nodes.tracking import max_lost_s_option, max_speed_option
+from planted.nodes.pose_people import MultiPose
+from planted.nodes.tracking import max_lost_s_option, max_speed_option, people_option
 from planted.stream.errors import ConfigError, SourceError
 from planted.stream.messages import Camera, Frame
 from planted.stream.options import REQUIRED, RunOptions, option
+from planted.stream.people import MAX_PEOPLE, pack
 
 log = logging.getLogger("planted")
 DEFAULT_HFOV_DEG = 60.0     # typical laptop/USB webcam (a C920 is ~70); use calib= when it matters
@@ -56,6 +58,10 @@ class PoseOptions:
                             "(largest, most central), 1 the next, ... (docs/pose.md)")
     max_speed: float = max_speed_option()
     max_lost_s: float = max_lost_s_option()
+    people: int = people_option()
+    detect_every: int = option(5, "--people N: the person detector runs on the full frame at most every this "
+                                  "many frames while a slot is free or someone is missing (5: 6 Hz at 30 fps); "
+                                  "lower finds newcomers sooner, each run costs about 12 ms", "frames")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,10 +93,16 @@ class PoseSource(Source):
     def __init__(self, *, model: str = "full", hfov_deg: float = DEFAULT_HFOV_DEG,
                  calib: str | None = None, threads: int = 1, max_frames: int | None = None,
                  person: int = 0, max_speed: float = 6.0, max_lost_s: float = 1.0,
-                 estimator: BlazePose | None = None):
+                 people: int = 1, detect_every: int = 5, estimator: BlazePose | None = None):
         super().__init__()
         if type(person) is not int or person < 0:
             raise ConfigError(f"person must be an integer >= 0, not {person!r}")
+        if type(people) is not int or not 1 <= people <= MAX_PEOPLE:
+            raise ConfigError(f"people must be an integer in [1, {MAX_PEOPLE}], not {people!r}")
+        if type(detect_every) is not int or detect_every < 1:
+            raise ConfigError(f"detect_every must be an integer >= 1, not {detect_every!r}")
+        self.people, self.detect_every = people, detect_every
+        self.multi: MultiPose | None = None
         if not (max_speed > 0 and max_lost_s > 0):
             raise ConfigError(f"max_speed and max_lost_s must be positive, not {max_speed!r}, {max_lost_s!r}")
         self.tracking = {"person": person, "max_speed": float(max_speed), "max_lost_s": float(max_lost_s)}
@@ -112,20 +124,30 @@ class PoseSource(Source):
         self.pose.person, self.pose.fps = self.tracking["person"], fps
         self.pose.max_speed, self.pose.max_lost_s = self.tracking["max_speed"], self.tracking["max_lost_s"]
         self.pose.reset()                                   # a new stream: no region, no performer yet
+        if self.people > 1:                                 # several people: nodes/pose_people.py
+            self.multi = MultiPose(self.pose, self.people, detect_every=self.detect_every, fps=fps,
+                                   max_speed=self.tracking["max_speed"], max_lost_s=self.tracking["max_lost_s"])
 
     def reset(self) -> None:
         if self.pose is not None:
             self.pose.reset()
+        if self.multi is not None:
+            self.multi.reset()
 
-    def estimate(self, image: np.ndarray) -> PoseResult:
+    def estimate(self, image: np.ndarray) -> PoseResult | tuple:
+        """The performer's PoseResult; with people > 1 MultiPose's (people, timings, detected)."""
         h, w = image.shape[:2]
         if self.camera is None or (self.camera.width, self.camera.height) != (w, h):
             self.camera = self._intrinsics(w, h)
+        if self.multi is not None:
+            return self.multi(image, self.camera)
         return self.pose(image, self.camera)
 
-    def make_frame(self, index: int, t_ns: int, res: PoseResult, capture_mono_ns: int,
+    def make_frame(self, index: int, t_ns: int, res: PoseResult | tuple, capture_mono_ns: int,
                    decode_ms: float, **meta) -> Frame:
         """The message for one image; counts frames without a person."""
+        if isinstance(res, tuple):
+            return self._people_frame(index, t_ns, res, capture_mono_ns, decode_ms, **meta)
         if not res.found:
             self.counters["no_person"] += 1
         if res.detected:
@@ -140,6 +162,32 @@ class PoseSource(Source):
                         "presence": round(res.presence, 4), "tracking": res.tracking,
                         "track": res.track, **meta})
         # The first hop is the capture instant, so hop-based latency includes pose estimation.
+        f.hops.append(((self.name or "camera") + ".capture", int(capture_mono_ns)))
+        f.meta["latency_ms"] = round((time.monotonic_ns() - capture_mono_ns) / 1e6, 3)
+        return f
+
+    def _people_frame(self, index: int, t_ns: int, res: tuple, capture_mono_ns: int,
+                      decode_ms: float, **meta) -> Frame:
+        """--people N: a people frame (stream/people.py), one person per chosen track."""
+        people, tm, detected = res
+        found = [r for _, _, r, _ in people if r is not None]
+        if not found:
+            self.counters["no_person"] += 1
+        if detected:
+            self.counters["detector_runs"] += 1
+        self.counters["frames"] += 1
+        persons = []
+        for slot, track, r, state in people:
+            self.counters[f"tracking_{state}"] += 1
+            z = np.zeros((25, 3), np.float32)
+            persons.append(Frame(index, int(t_ns), arrays={
+                "keypoints2d": z if r is None else r.keypoints2d, "keypoints3d": z if r is None else r.keypoints3d},
+                meta={"person": r is not None, "presence": 0.0 if r is None else round(r.presence, 4),
+                      "tracking": state, "track": track, "slot": slot}))
+        timings = {"decode": round(decode_ms, 3), **{k: round(v, 3) for k, v in tm.items()}}
+        base = Frame(frame=index, t_ns=int(t_ns), source=self.source_id, layout="BODY_25", camera=self.camera,
+                     meta={"timings_ms": timings, "detected": detected, "people_found": len(found), **meta})
+        f = pack(base, persons)
         f.hops.append(((self.name or "camera") + ".capture", int(capture_mono_ns)))
         f.meta["latency_ms"] = round((time.monotonic_ns() - capture_mono_ns) / 1e6, 3)
         return f

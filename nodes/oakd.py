@@ -157,10 +157,16 @@ class OakdHost:
             self.src.camera = intrinsics_from_frame(rgb) or self.src._intrinsics(image.shape[1], image.shape[0])
         res = self.src.estimate(image)
         n_depth = 0
-        if depth_mm is not None and res.found:
+        # --people N: (people, timings, detected), each person's keypoints fused alike
+        people = [r for _, _, r, _ in res[0] if r is not None] if isinstance(res, tuple) else [res]
+        tm = res[1] if isinstance(res, tuple) else res.timings_ms
+        if depth_mm is not None:
             t1 = time.perf_counter()
-            res.keypoints3d, n_depth = fuse_depth(res, depth_mm, self.src.camera)
-            res.timings_ms["post"] = res.timings_ms.get("post", 0.0) + (time.perf_counter() - t1) * 1e3
+            for r in people:
+                if r.found:
+                    r.keypoints3d, n = fuse_depth(r, depth_mm, self.src.camera)
+                    n_depth += n
+            tm["post"] = tm.get("post", 0.0) + (time.perf_counter() - t1) * 1e3
         return self.src.make_frame(index, t_ns, res, mono_ns(rgb), decode_ms,
                                    capture_seq=int(rgb.getSequenceNum()), depth_points=n_depth)
 

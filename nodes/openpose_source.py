@@ -347,5 +347,5 @@ class OpenPoseSource(Source):
                 self.counters[f"tracking_{state}"] += 1
                 persons.append(Frame(i, 0, arrays={"keypoints2d": kp},
                                      meta={**meta, "tracking": state, "track": track, "slot": slot}))
-            base = Frame(frame=i, t_ns=round(i * 1e9 / self.fps), source=source, camera=self.camera)
+            base = Frame(frame=i, t_ns=round(i * 1e9 / self.fps), source=source, camera=self.camera, meta=meta)
             yield pack(base, persons)

@@ -6,7 +6,8 @@ link, a restart de-duplicating by index). Such a "people frame" carries
     meta["tracks"]   [track id per slot]: the people of this frame, in slot order
     meta["persons"]  [meta dict per slot]: each person's own meta (track, tracking, slot, ...)
     arrays "NAME.I"  person I's array NAME (keypoints2d.0, joints.1, ...)
-and nothing else person-specific. A frame without meta["tracks"] (N = 1, the default) is an
+and, beside them, the frame's own meta (the camera's timings, capture_seq, ...), which every
+person's frame gets too when unpacked. A frame without meta["tracks"] (N = 1, the default) is an
 ordinary single-person frame and is never touched here. `unpack` gives the people as ordinary
 single-person frames, `pack` builds a people frame from them.
 
@@ -42,7 +43,7 @@ def is_people_frame(f: Frame) -> bool:
 def unpack(f: Frame) -> list[Frame]:
     """A people frame -> one single-person Frame per slot (arrays shared, not copied); an
     ordinary frame -> [f]. Each person's frame keeps the frame's index, clock, camera and hops,
-    and the link's meta["topic"]."""
+    and the frame's own meta under the person's (meta["topic"] included)."""
     if TRACKS not in f.meta:
         return [f]
     persons = f.meta.get(PERSONS) or [{} for _ in f.meta[TRACKS]]
@@ -51,12 +52,10 @@ def unpack(f: Frame) -> list[Frame]:
         base, _, slot = name.rpartition(".")
         if base and slot.isdigit() and int(slot) < len(arrays):
             arrays[int(slot)][base] = a
-    topic = f.meta.get("topic")
+    shared = {k: v for k, v in f.meta.items() if k not in (TRACKS, PERSONS)}
     out = []
     for i, m in enumerate(persons):
-        meta = dict(m)
-        if topic is not None:
-            meta["topic"] = topic
+        meta = {**shared, **m}
         out.append(Frame(f.frame, f.t_ns, f.source, f.layout, f.camera, list(f.hops), arrays[i], meta))
     return out
 
@@ -67,7 +66,9 @@ def pack(base: Frame, persons: list[Frame]) -> Frame:
     when it has one: a stage may have changed it)."""
     meta = {k: v for k, v in base.meta.items() if k not in (TRACKS, PERSONS, "topic")}
     meta[TRACKS] = [int(p.meta.get("track", -1)) for p in persons]
-    meta[PERSONS] = [{k: v for k, v in p.meta.items() if k != "topic"} for p in persons]
+    # what a person's meta shares with the frame's stays in the frame's alone
+    meta[PERSONS] = [{k: v for k, v in p.meta.items() if k != "topic" and not (k in meta and meta[k] == v)}
+                     for p in persons]
     arrays = {f"{name}.{i}": a for i, p in enumerate(persons) for name, a in p.arrays.items()}
     camera = next((p.camera for p in persons if p.camera is not None), base.camera)
     return Frame(base.frame, base.t_ns, base.source, base.layout, camera, list(base.hops), arrays, meta)

@@ -160,7 +160,7 @@ def test_two_people_end_to_end_through_every_sink(tmp_path):
                                   {"source": {"width": 1920, "height": 1080},
                                    "video": {"width": 320, "height": 180}}, people=2)
         assert [s.per_track for s in g.nodes.values()] == [False, True, True, True, False, False, True, True, False]
-        res = run_graph(g, "processes", True)
+        res = run_graph(g, "direct", True)
         assert res.exit_code == 0, res.table()
         got = {"A": _vmc_frames(a), "B": _vmc_frames(b)}
     finally:
@@ -186,3 +186,48 @@ def test_two_people_end_to_end_through_every_sink(tmp_path):
     cap = cv2.VideoCapture(str(out / "p.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
     cap.release()
+
+
+def test_per_track_spec_survives_the_process_boundary(tmp_path):
+    """processes mode rebuilds each node from NodeSpec.to_dict() in its own process."""
+    g = graphs.standard_graph(f"openpose:{tmp_path}", [f"bvh:{tmp_path}/m.bvh", "vmc:127.0.0.1:40000"], people=3)
+    for name in ("cleanup", "contacts", "recon", "bvh", "vmc"):
+        node = graphs.NodeSpec(**g.nodes[name].to_dict()).build()
+        assert isinstance(node, PerTrack), name
+    assert graphs.NodeSpec(**g.nodes["source"].to_dict()).build().people == 3
+    bvh = g.nodes["bvh"]
+    assert type(graphs.load_class(bvh.cls).per_track_spec(bvh.spec, 7, 1)) is str
+    assert graphs.load_class(bvh.cls).per_track_spec(f"{tmp_path}/m.bvh", 7, 1) == f"{tmp_path}/m.track7.bvh"
+    assert graphs.load_class(g.nodes["vmc"].cls).per_track_spec("127.0.0.1:40000", 7, 2) == "127.0.0.1:40002"
+
+
+def test_people_option_is_refused_where_a_source_finds_one_person(tmp_path):
+    with pytest.raises(graphs.ConfigError, match="finds one person"):
+        graphs.standard_graph(f"jsonl:{tmp_path}/x.jsonl", ["progress"], people=2)
+
+
+def test_camera_front_end_finds_two_people_and_keeps_them(tmp_path):
+    """Two people in one 1280x720 image (the tai chi performer beside a mirrored copy of
+    themselves): both found by the first frame's detector, then followed region by region
+    in their slots, no detector run after the first frame."""
+    from planted.nodes.pose import BlazePose
+    from planted.nodes.pose_people import MultiPose
+    from planted.stream.layout import INDEX
+    from planted.stream.messages import Camera
+    from planted.stream.paths import TAIJI_VIDEO
+    from tests.conftest import need
+    need(TAIJI_VIDEO)
+    cap = cv2.VideoCapture(str(TAIJI_VIDEO))
+    mp = MultiPose(BlazePose("full"), 2)
+    got = []
+    for _ in range(8):
+        img = cap.read()[1][:, 320:960]
+        two = np.hstack([img, cv2.flip(img, 1)])
+        got.append(mp(two, Camera.from_fov(1280, 720, 60)))
+    cap.release()
+    assert [d for _, _, d in got] == [True] + [False] * 7
+    for i, (people, _, _) in enumerate(got):
+        assert [(s, st) for s, _, _, st in people] == [(0, "new" if i == 0 else "tracked"), (1, "new" if i == 0 else "tracked")]
+        xs = sorted(r.keypoints2d[INDEX["MidHip"], 0] for _, _, r, _ in people)
+        assert xs[0] < 640 < xs[1]                                   # one each side
+    assert {t for people, _, _ in got for _, t, _, _ in people} == {0, 1}
