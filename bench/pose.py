@@ -7,12 +7,18 @@
    decode, region, inference, post, cleanup, contacts, and the whole frame; throughput as a
    multiple of the video's real time and of a 30 fps camera (target >= 1.5x);
 3. camera-to-message latency, video paced in real time: from the frame's capture instant (its
-   due time) to its encoded message (target <= 1.5 frame periods).
+   due time) to its encoded message (target <= 1.5 frame periods);
+4. --people N (default 2; 1 skips it): on a two-person video made from the tai chi take (the
+   performer beside a mirrored copy, 1280x720, written to a temp folder), the pose cost per
+   frame for 1..N people and per person, then the whole standard graph (processes mode, one
+   process per stage, a JSON-lines sink) for 1 and N people: lossless throughput, and paced at
+   the video's 30 fps with live flow (output fps, frames dropped), both in the same command.
 Times are wall clock on a shared machine (other jobs run on the same 2 cores): expect noise.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -83,6 +89,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=240)
     ap.add_argument("--paced-frames", type=int, default=120)
     ap.add_argument("--model", default="full")
+    ap.add_argument("--people", type=int, default=2, help="section 4 up to N people (1: skip it)")
     a = ap.parse_args()
     pose = BlazePose(a.model)
 
@@ -161,6 +168,77 @@ def main() -> None:
     print(f"camera-to-message latency (paced, {len(lat)} frames): p50 {p50:.1f} ms, p99 {p99:.1f} ms "
           f"= {p50 / period:.2f} / {p99 / period:.2f} frame periods at {fps:.2f} fps, "
           f"{p50 / 33.33:.2f} / {p99 / 33.33:.2f} at 30 fps (target <= 1.5); late frames {src.counters['late']}")
+    if a.people > 1:
+        people_section(pose, a.frames, a.people, a.model)
+
+
+def two_person_video(out: Path, frames: int) -> Path:
+    """The tai chi take (1280x720, one performer near the centre) as two people: the middle
+    640 columns beside their mirror image, 1280x720 again."""
+    import cv2
+    cap = cv2.VideoCapture(str(VIDEO))
+    path = out / "two_people.mp4"
+    # written at 30 fps (the take is 23.976): paced, it plays like a 30 fps camera
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (1280, 720))
+    for _ in range(frames):
+        ok, img = cap.read()
+        if not ok:
+            break
+        mid = img[:, 320:960]
+        w.write(np.hstack([mid, cv2.flip(mid, 1)]))
+    w.release()
+    cap.release()
+    return path
+
+
+def people_section(pose: BlazePose, frames: int, people: int, model: str) -> None:
+    import tempfile
+    from planted.stream import graphs
+    from planted.stream.runner import run_graph
+    with tempfile.TemporaryDirectory() as tmp:
+        video = two_person_video(Path(tmp), frames)
+        print(f"\n--people: {video.name}, 1280x720 at 30 fps, two people (the tai chi performer and a "
+              f"mirrored copy), {frames} frames, model {model}; load average {os.getloadavg()[0]:.1f} "
+              f"on {os.cpu_count()} cores")
+        print(f"| {'pose per frame (ms)':<24} | {'p50':>8} | {'p99':>8} | {'n':>6} | note")
+        print(f"|{'-' * 26}|{'-' * 10}|{'-' * 10}|{'-' * 8}|------")
+        base = None
+        for n in range(1, people + 1):
+            pose.reset()
+            src = VideoSource(str(video), fast=True, max_frames=frames, estimator=pose, people=n)
+            src.setup()
+            whole, lm = [], []
+            for f in src.frames():
+                t = f.meta["timings_ms"]
+                whole.append(sum(v for k, v in t.items() if k != "decode"))
+                lm.append(t["inference"] + t["post"])
+            found = src.counters["frames"] - src.counters["no_person"]
+            runs = src.multi.stats["landmark_runs"] / len(whole) if src.multi else 1.0
+            p50 = pct(whole)[0]
+            base = p50 if n == 1 else base
+            note = (f"{runs:.2f} landmark runs a frame, detector on {src.counters['detector_runs']} frames, "
+                    f"someone found in {found}")
+            if n > 1:
+                note += f"; +{(p50 - base) / (n - 1):.1f} ms a person beyond the first"
+            row(f"{n} {'person (performer path)' if n == 1 else 'people (MultiPose)'}", whole, note)
+            row("  of which landmark+post", lm)
+        print()
+        for n in (1, people):
+            out = Path(tmp) / f"n{n}"
+            for fast in (True, False):
+                g = graphs.standard_graph(f"video:{video}", [f"jsonl:{out}/f{int(fast)}.jsonl"],
+                                          {"source": {"model": model}}, people=n)
+                g.runtime.stats_every_s = 0
+                r = run_graph(g, "processes", fast)
+                sink = r.nodes["jsonl"]
+                recon = r.nodes["recon"]
+                how = "lossless, as fast as it goes" if fast else "paced at 30 fps, live flow"
+                ok = "" if fast else ("  (meets >= 30)" if (sink["fps"] or 0) >= 29.5 and r.total("drops") == 0
+                                      else "  (MISSES 30 fps: frames dropped)")
+                print(f"whole graph, {n} {'person' if n == 1 else 'people'}, {how} (load {os.getloadavg()[0]:.1f}): "
+                      f"camera-to-output "
+                      f"{sink['fps']} frames/s at the sink, {sink['in']} frames out, {r.total('drops')} dropped; "
+                      f"recon proc p50 {recon['proc'][0]:.1f} ms{ok}")
 
 
 if __name__ == "__main__":
