@@ -94,6 +94,76 @@ def synthetic(seeds: int = 20) -> dict:
     return out
 
 
+def synthetic_people(seeds: int = 20) -> dict:
+    """The same crossings with --people 2 (tracking.Crowd, live): both captured; an identity
+    switch is a track that is given as A in one frame and as B in another (frames where the
+    two hips are within 30 px are either); and the share of frames each visible person is
+    captured in."""
+    out = {}
+    for name, occ in (("crossing, --people 2", (0, 0)), ("crossing + 1 s occlusion, --people 2", (45, 75))):
+        switches = got = visible = 0
+        for seed in range(seeds):
+            rng = np.random.default_rng(seed)
+            seq = crossing(rng, occlude=occ)
+            crowd = tracking.Crowd(tracking.Tracker(FPS, image_wh=(1920, 1080)), 2)
+            who: dict[int, set] = {}
+            for f, people in enumerate(seq):
+                xa, xb = 300 + 10 * f, 1900 - 25 * (f - 20)
+                visible += len(people)
+                for _, track, k, _ in crowd.step(people):
+                    if k is None:
+                        continue
+                    got += 1
+                    x = hips_x(people[k])
+                    if abs(xa - xb) >= 30:
+                        who.setdefault(track, set()).add("A" if abs(x - xa) < abs(x - xb) else "B")
+            switches += sum(len(v) - 1 for v in who.values())
+        out[name] = {"switches": int(switches), "right_share": float(got / visible)}
+    return out
+
+
+def run_people(path, n: int, max_frames: int | None = None) -> dict:
+    """The standard graph with --people n on the video (direct mode, lossless, a JSON-lines
+    sink) -> per track: frames captured, lost, largest 2D hip jump (body sizes) and largest
+    reconstructed root jump (m) between frames at most 3 apart."""
+    import json
+    import tempfile
+    from planted.stream import graphs
+    from planted.stream.runner import run_graph
+    with tempfile.TemporaryDirectory() as tmp:
+        params = {"source": {"max_frames": max_frames}} if max_frames else {}
+        g = graphs.standard_graph(f"video:{path}", [f"jsonl:{tmp}/f.jsonl"], params, people=n)
+        t0 = time.perf_counter()
+        run_graph(g, "direct", True)
+        wall_s = time.perf_counter() - t0
+        lines = [json.loads(x) for x in open(f"{tmp}/f.jsonl").read().splitlines()[1:]]
+    per: dict[int, dict] = {}
+    for x in lines:
+        m = x.get("meta", {})
+        if "track" not in m:
+            continue
+        p = per.setdefault(m["track"], {"slot": m.get("slot"), "frames": [], "lost": 0, "hip": {}, "root": {}})
+        p["frames"].append(x["frame"])
+        p["lost"] += m.get("tracking") == "lost"
+        kp = np.array(x["keypoints2d"], float)
+        if kp[HIP, 2] > 0:
+            p["hip"][x["frame"]] = (kp[HIP, :2], tracking.size_px(kp) if tracking.box(kp) is not None else np.nan)
+        if x.get("joints") and m.get("recon", {}).get("person", True):
+            p["root"][x["frame"]] = np.array(x["joints"]["MidHip"])
+    out = {}
+    for t, p in sorted(per.items()):
+        def steps(d):
+            fr = sorted(d)
+            return [(a, b) for a, b in zip(fr, fr[1:]) if b - a <= 3]
+        hip = [np.hypot(*(p["hip"][b][0] - p["hip"][a][0])) / p["hip"][a][1] for a, b in steps(p["hip"])]
+        root = [float(np.linalg.norm(p["root"][b] - p["root"][a])) for a, b in steps(p["root"])]
+        out[t] = {"slot": p["slot"], "first": min(p["frames"]), "last": max(p["frames"]),
+                  "captured": len(p["frames"]) - p["lost"], "lost": p["lost"],
+                  "hip2d_sizes": float(np.nanmax(hip)) if hip else 0.0,
+                  "recon_root_m": max(root) if root else 0.0}
+    return {"tracks": out, "frames": len({x["frame"] for x in lines}), "fps": len({x["frame"] for x in lines}) / wall_s}
+
+
 def run_pose(path, gate: bool, max_frames: int | None = None) -> dict:
     """BlazePose over the video -> per frame kp2d (F, 25, 3), kp3d (F, 25, 3), track (F,), state."""
     from planted.nodes.pose import BlazePose
@@ -189,9 +259,13 @@ def jumps(run: dict, root_recon: np.ndarray | None) -> dict:
     return out
 
 
-def evaluate(path=VIDEO, max_frames: int | None = None, recon: bool = True, log=print) -> dict:
-    res = {"synthetic": synthetic()}
+def evaluate(path=VIDEO, max_frames: int | None = None, recon: bool = True, log=print,
+             people: int = 2) -> dict:
+    res = {"synthetic": {**synthetic(), **(synthetic_people() if people > 1 else {})}}
     log(f"synthetic (20 seeds): {res['synthetic']}")
+    if people > 1:
+        res["people"] = run_people(path, people, max_frames)
+        log(f"--people {people}: {res['people']}")
     for name, gate in (("before", False), ("after", True)):
         run = run_pose(path, gate, max_frames)
         res[name] = jumps(run, run_recon(run) if recon else None)
@@ -213,6 +287,13 @@ def table(res: dict) -> str:
             lines.append(f"| {label} | {fmt.format(res['before'][key])} | {fmt.format(res['after'][key])} |")
     lines += ["", "| synthetic, 20 seeds | identity switches (frames on B) | frames on A / A visible |", "|---|---|---|"]
     lines += [f"| {k} | {v['switches']} | {v['right_share']:.3f} |" for k, v in res["synthetic"].items()]
+    if "people" in res:
+        pr = res["people"]
+        lines += ["", f"--people: {pr['frames']} frames, {pr['fps']:.1f} frames/s end to end (direct mode, one core)", "",
+                  "| track | slot | frames | captured | lost | largest 2D hip jump, body sizes | largest reconstructed root jump, m |",
+                  "|---|---|---|---|---|---|---|"]
+        lines += [f"| {t} | {v['slot']} | {v['first']}-{v['last']} | {v['captured']} | {v['lost']} | "
+                  f"{v['hip2d_sizes']:.2f} | {v['recon_root_m']:.2f} |" for t, v in pr["tracks"].items()]
     return "\n".join(lines)
 
 
@@ -220,9 +301,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--video", default=str(VIDEO), help="the video (default: the sports2d demo)")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--no-recon", action="store_true", help="pose only (skip the reconstruction chain)")
+    p.add_argument("--people", type=int, default=2, help="also the crossings and the video with --people N "
+                                                         "(default 2; 1 skips it)")
 
 
 def run(args) -> int:
-    res = evaluate(args.video, args.frames, not args.no_recon)
+    res = evaluate(args.video, args.frames, not args.no_recon, people=args.people)
     print(table(res))
     return 0

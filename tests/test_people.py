@@ -231,3 +231,18 @@ def test_camera_front_end_finds_two_people_and_keeps_them(tmp_path):
         xs = sorted(r.keypoints2d[INDEX["MidHip"], 0] for _, _, r, _ in people)
         assert xs[0] < 640 < xs[1]                                   # one each side
     assert {t for people, _, _ in got for _, t, _, _ in people} == {0, 1}
+
+
+def test_cli_people_option(tmp_path, capsys):
+    from planted.cli.main import main
+    rng = np.random.default_rng(2)
+    _write(tmp_path / "op", [[person(500, 400, rng=rng), person(1400, 450, rng=rng)] for _ in range(12)])
+    out = tmp_path / "out"
+    out.mkdir()                                   # bvh: the folder must exist, as with one person
+    assert main(["run", "--source", f"openpose:{tmp_path / 'op'}", "--people", "2", "--fast", "--mode",
+                 "direct", "--sink", f"bvh:{out}/m.bvh"]) == 0
+    assert "[one per track]" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["m.track0.bvh", "m.track1.bvh"]
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--source", "openpose:x", "--people", "0", "--sink", "progress"])
+    assert e.value.code == 2
