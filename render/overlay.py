@@ -40,8 +40,12 @@ def overlay_lines(frame, stats: dict) -> list[str]:
     hops = hop_latencies_ms(frame.hops)
     if hops:
         lines.append("latency ms  " + "  ".join(f"{n} {ms:.1f}" for n, ms in hops))
-    for p in frame.meta.get("persons", ()):       # --people N: each person (stream/people.py)
-        lines.append(f"slot {p.get('slot', 0)}  track {p.get('track', -1)}  {p.get('tracking', '-')}")
+    if "tracks" in frame.meta:                   # --people N: a line per person (stream/people.py)
+        for i, p in enumerate(frame.meta.get("persons", ())):
+            c = frame.get(f"contact_state.{i}")
+            on = "  contact " + " ".join(f"{n} {'ON' if v else 'off'}" for n, v in zip(FOOT_POINTS, c)) if c is not None else ""
+            lines.append(f"slot {p.get('slot', 0)}  track {p.get('track', -1)}  {p.get('tracking', '-')}{on}")
+        return lines
     if "tracking" in frame.meta:                 # the performer (nodes/tracking.py)
         lines.append(f"tracking {frame.meta['tracking']}  track {frame.meta.get('track', -1)}")
     c = frame.get("contact_state")

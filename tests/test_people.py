@@ -246,3 +246,31 @@ def test_cli_people_option(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["run", "--source", "openpose:x", "--people", "0", "--sink", "progress"])
     assert e.value.code == 2
+
+
+def test_preview_draws_everyone_in_their_track_colour():
+    from planted.render.loop import RenderLoop
+    from planted.render.overlay import overlay_lines
+    from planted.render.scene import Scene
+    from tests.testpose import tpose_frame
+    persons = []
+    for slot, (track, dx) in enumerate(((0, -0.8), (1, 0.8))):
+        f = tpose_frame()
+        j = f["joints"].copy()
+        j[:, 0] += dx
+        persons.append(Frame(0, 0, arrays={**f.arrays, "joints": j},
+                             meta={**f.meta, "track": track, "slot": slot, "tracking": "tracked"}))
+    frame = pack(Frame(0, 0), persons)
+    scene = Scene(640, 360)
+    try:
+        img = RenderLoop(640, 360, emit=lambda *_: None).draw(scene, frame, True).astype(int)
+    finally:
+        scene.release()
+    b, g, r = img[..., 0], img[..., 1], img[..., 2]
+    yellow = np.nonzero((r > 1.6 * b) & (g > 1.6 * b) & (r > 120))[1]      # track 0
+    cyan = np.nonzero((b > 1.6 * r) & (g > 1.6 * r) & (b > 120))[1]        # track 1
+    assert len(yellow) > 200 and len(cyan) > 200
+    assert yellow.mean() + 50 < cyan.mean()                                # track 0 is the one on the left
+    assert [x for x in overlay_lines(frame, {}) if x.startswith("slot")] == [
+        "slot 0  track 0  tracked  contact left_toe ON left_heel ON right_toe off right_heel off",
+        "slot 1  track 1  tracked  contact left_toe ON left_heel ON right_toe off right_heel off"]
