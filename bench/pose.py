@@ -8,11 +8,12 @@
    multiple of the video's real time and of a 30 fps camera (target >= 1.5x);
 3. camera-to-message latency, video paced in real time: from the frame's capture instant (its
    due time) to its encoded message (target <= 1.5 frame periods);
-4. --people N (default 2; 1 skips it): on a two-person video made from the tai chi take (the
-   performer beside a mirrored copy, 1280x720, written to a temp folder), the pose cost per
-   frame for 1..N people and per person, then the whole standard graph (processes mode, one
-   process per stage, a JSON-lines sink) for 1 and N people: lossless throughput, and paced at
-   the video's 30 fps with live flow (output fps, frames dropped), both in the same command.
+4. --people N (default 2; 1 skips it): on an N-person video made from the tai chi take (copies
+   of the performer side by side, every other mirrored, 1280x720 at 30 fps, written to a temp
+   folder), the pose cost per frame for 1..N people and per person, then the whole standard
+   graph (processes mode, one process per stage, a JSON-lines sink) for 1, 2 and N people:
+   lossless throughput, and paced at 30 fps with live flow (output fps, frames dropped), all in
+   the same command.
 Times are wall clock on a shared machine (other jobs run on the same 2 cores): expect noise.
 """
 from __future__ import annotations
@@ -90,8 +91,11 @@ def main() -> None:
     ap.add_argument("--paced-frames", type=int, default=120)
     ap.add_argument("--model", default="full")
     ap.add_argument("--people", type=int, default=2, help="section 4 up to N people (1: skip it)")
+    ap.add_argument("--people-only", action="store_true", help="section 4 alone")
     a = ap.parse_args()
     pose = BlazePose(a.model)
+    if a.people_only:
+        return people_section(pose, a.frames, max(2, a.people), a.model)
 
     src = VideoSource(str(a.video), fast=True, max_frames=a.frames, estimator=pose)
     src.setup()
@@ -172,72 +176,90 @@ def main() -> None:
         people_section(pose, a.frames, a.people, a.model)
 
 
-def two_person_video(out: Path, frames: int) -> Path:
-    """The tai chi take (1280x720, one performer near the centre) as two people: the middle
-    640 columns beside their mirror image, 1280x720 again."""
+def people_video(out: Path, frames: int, people: int) -> Path:
+    """The tai chi take (1280x720, one performer near the centre) as `people` people: the
+    middle 640 columns side by side, every other one mirrored, scaled by 2/people when more
+    than two (standing on the bottom edge), in a 1280x720 frame again."""
     import cv2
     cap = cv2.VideoCapture(str(VIDEO))
-    path = out / "two_people.mp4"
+    path = out / f"{people}_people.mp4"
     # written at 30 fps (the take is 23.976): paced, it plays like a 30 fps camera
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (1280, 720))
+    cw, ch = (640, 720) if people <= 2 else (1280 // people, 720 * 2 // people)
     for _ in range(frames):
         ok, img = cap.read()
         if not ok:
             break
-        mid = img[:, 320:960]
-        w.write(np.hstack([mid, cv2.flip(mid, 1)]))
+        mid = cv2.resize(img[:, 320:960], (cw, ch), interpolation=cv2.INTER_AREA)
+        canvas = np.zeros((720, 1280, 3), np.uint8)
+        x0 = (1280 - cw * people) // 2
+        for k in range(people):
+            canvas[720 - ch:, x0 + k * cw:x0 + (k + 1) * cw] = cv2.flip(mid, 1) if k % 2 else mid
+        w.write(canvas)
     w.release()
     cap.release()
     return path
 
 
 def people_section(pose: BlazePose, frames: int, people: int, model: str) -> None:
+    """Pose cost for 1..people on videos with that many people, frame by frame in turn (so the
+    load of the shared machine falls on every N alike), then the whole graph for 1, 2, people."""
     import tempfile
     from planted.stream import graphs
     from planted.stream.runner import run_graph
     with tempfile.TemporaryDirectory() as tmp:
-        video = two_person_video(Path(tmp), frames)
-        print(f"\n--people: {video.name}, 1280x720 at 30 fps, two people (the tai chi performer and a "
-              f"mirrored copy), {frames} frames, model {model}; load average {os.getloadavg()[0]:.1f} "
-              f"on {os.cpu_count()} cores")
+        counts = range(1, people + 1)
+        videos = {n: people_video(Path(tmp), frames, n) for n in counts}
+        print(f"\n--people: 1280x720 at 30 fps, N people in view (copies of the tai chi performer, every "
+              f"other mirrored), {frames} frames, model {model}; load average {os.getloadavg()[0]:.1f} "
+              f"on {os.cpu_count()} cores; the N runs take frames in turn")
         print(f"| {'pose per frame (ms)':<24} | {'p50':>8} | {'p99':>8} | {'n':>6} | note")
         print(f"|{'-' * 26}|{'-' * 10}|{'-' * 10}|{'-' * 8}|------")
-        base = None
-        for n in range(1, people + 1):
-            pose.reset()
-            src = VideoSource(str(video), fast=True, max_frames=frames, estimator=pose, people=n)
-            src.setup()
-            whole, lm = [], []
-            for f in src.frames():
+        srcs, gens = {}, {}
+        for n in counts:
+            # one estimator each: the performer path keeps its region in the BlazePose itself
+            est = pose if n == 1 else BlazePose(model)
+            srcs[n] = VideoSource(str(videos[n]), fast=True, max_frames=frames, estimator=est, people=n)
+            srcs[n].setup()
+            gens[n] = srcs[n].frames()
+        whole = {n: [] for n in counts}
+        lm = {n: [] for n in counts}
+        while gens:
+            for n in list(gens):
+                f = next(gens[n], None)
+                if f is None:
+                    del gens[n]
+                    continue
                 t = f.meta["timings_ms"]
-                whole.append(sum(v for k, v in t.items() if k != "decode"))
-                lm.append(t["inference"] + t["post"])
+                whole[n].append(sum(v for k, v in t.items() if k != "decode"))
+                lm[n].append(t["inference"] + t["post"])
+        base = pct(whole[1])[0]
+        for n in counts:
+            src = srcs[n]
             found = src.counters["frames"] - src.counters["no_person"]
-            runs = src.multi.stats["landmark_runs"] / len(whole) if src.multi else 1.0
-            p50 = pct(whole)[0]
-            base = p50 if n == 1 else base
+            runs = src.multi.stats["landmark_runs"] / len(whole[n]) if src.multi else 1.0
             note = (f"{runs:.2f} landmark runs a frame, detector on {src.counters['detector_runs']} frames, "
                     f"someone found in {found}")
             if n > 1:
-                note += f"; +{(p50 - base) / (n - 1):.1f} ms a person beyond the first"
-            row(f"{n} {'person (performer path)' if n == 1 else 'people (MultiPose)'}", whole, note)
-            row("  of which landmark+post", lm)
+                note += f"; +{(pct(whole[n])[0] - base) / (n - 1):.1f} ms a person beyond the first"
+            row(f"{n} {'person (performer path)' if n == 1 else 'people (MultiPose)'}", whole[n], note)
+            row("  of which landmark+post", lm[n], f"{pct(lm[n])[0] / runs:.1f} ms a landmark run (p50)")
         print()
-        for n in (1, people):
+        for n in sorted({1, 2, people}):
             out = Path(tmp) / f"n{n}"
             for fast in (True, False):
-                g = graphs.standard_graph(f"video:{video}", [f"jsonl:{out}/f{int(fast)}.jsonl"],
+                g = graphs.standard_graph(f"video:{videos[n]}", [f"jsonl:{out}/f{int(fast)}.jsonl"],
                                           {"source": {"model": model}}, people=n)
                 g.runtime.stats_every_s = 0
+                load = os.getloadavg()[0]
                 r = run_graph(g, "processes", fast)
-                sink = r.nodes["jsonl"]
-                recon = r.nodes["recon"]
+                sink, recon = r.nodes["jsonl"], r.nodes["recon"]
                 how = "lossless, as fast as it goes" if fast else "paced at 30 fps, live flow"
                 ok = "" if fast else ("  (meets >= 30)" if (sink["fps"] or 0) >= 29.5 and r.total("drops") == 0
-                                      else "  (MISSES 30 fps: frames dropped)")
-                print(f"whole graph, {n} {'person' if n == 1 else 'people'}, {how} (load {os.getloadavg()[0]:.1f}): "
-                      f"camera-to-output "
-                      f"{sink['fps']} frames/s at the sink, {sink['in']} frames out, {r.total('drops')} dropped; "
+                                      else "  (MISSES 30 fps)")
+                print(f"whole graph, {n} {'person' if n == 1 else 'people'} in view and captured, {how} "
+                      f"(load {load:.1f}): camera-to-output {sink['fps']} frames/s at the sink, {sink['in']} "
+                      f"frames out, {r.total('drops')} dropped; pose {r.nodes['source']['fps']} frames/s, "
                       f"recon proc p50 {recon['proc'][0]:.1f} ms{ok}")
 
 
