@@ -155,11 +155,12 @@ def test_two_people_end_to_end_through_every_sink(tmp_path):
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     try:
         sinks = [f"jsonl:{out}/f.jsonl", f"mcap:{out}/s.mcap", f"bvh:{out}/m.bvh",
-                 f"vmc:127.0.0.1:{a.getsockname()[1]}", f"video:{out}/p.mp4"]
+                 f"vmc:127.0.0.1:{a.getsockname()[1]}", f"video:{out}/p.mp4", f"progress:{n}"]
         g = graphs.standard_graph(f"openpose:{tmp_path / 'op'}", sinks,
                                   {"source": {"width": 1920, "height": 1080},
                                    "video": {"width": 320, "height": 180}}, people=2)
-        assert [s.per_track for s in g.nodes.values()] == [False, True, True, True, False, False, True, True, False]
+        assert [s.per_track for s in g.nodes.values()] == [False, True, True, True, False, False, True, True,
+                                                           False, False]
         res = run_graph(g, "direct", True)
         assert res.exit_code == 0, res.table()
         got = {"A": _vmc_frames(a), "B": _vmc_frames(b)}
@@ -183,6 +184,7 @@ def test_two_people_end_to_end_through_every_sink(tmp_path):
     ra = np.array([f.root[0] for f in got["A"]])
     rb = np.array([f.root[0] for f in got["B"]])
     assert np.abs(ra - rb).max() > 0.1                              # two different people
+    assert res.nodes["progress"]["in"] == n
     cap = cv2.VideoCapture(str(out / "p.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
     cap.release()
