@@ -30,9 +30,9 @@ import numpy as np
 from planted.nodes.base import FileSink, Source
 from planted.stream.errors import BadMessage, ConfigError, SourceError
 from planted.stream.layout import FOOT_POINTS, LAYOUTS, to_body25
-from planted.stream.messages import DTYPES, INT64, MAX_ARRAYS, Camera, Frame, make_camera, validate
+from planted.stream.messages import DTYPES, INT64, MAX_ARRAYS, Camera, Frame, empty_keypoints, make_camera, validate
 from planted.stream.options import REQUIRED, RunOptions, option
-from planted.stream.people import is_people_frame, unpack
+from planted.stream.people import MAX_PEOPLE, is_people_frame, pack, unpack
 from planted.stream.recording import paced
 
 log = logging.getLogger("planted")
@@ -258,6 +258,9 @@ class JsonlSourceOptions:
     path: str = option(REQUIRED, "the .jsonl file (jsonl:FILE)")
     fps: float | None = option(None, 'frame rate when lines have no "t" and the header no fps '
                                      '(default: the run\'s --fps)', "frames/s")
+    people: int = option(1, "a file written with --people N (several lines per frame): 1 replays the first "
+                            "person of each frame (the lowest slot), N > 1 all of them, up to N (docs/people.md)",
+                         "people")
 
 
 @dataclass(frozen=True)
@@ -269,15 +272,19 @@ class JsonlSinkOptions:
 
 class JsonlSource(Source):
     """path -- the .jsonl file; fps -- used when lines have no "t" and the header no fps;
-    fast -- no pacing (lossless replay)."""
+    people -- for a file written with --people N: lines of one frame index are that frame's
+    people; 1 keeps the first (lowest slot), N > 1 makes a people frame (stream/people.py) of
+    up to N; fast -- no pacing (lossless replay)."""
     Options = JsonlSourceOptions
     emits = None                     # whatever the file holds
 
-    def __init__(self, path: str, fps: float | None = None, fast: bool = False):
+    def __init__(self, path: str, fps: float | None = None, people: int = 1, fast: bool = False):
         super().__init__()
         if fps is not None and (why := check_fps(fps)) is not None:
             raise ConfigError(f"jsonl: {why}")
-        self.path, self.fps, self.fast = Path(path), fps, bool(fast)
+        if type(people) is not int or not 1 <= people <= MAX_PEOPLE:
+            raise ConfigError(f"jsonl: people must be an integer in [1, {MAX_PEOPLE}], not {people!r}")
+        self.path, self.fps, self.fast, self.people = Path(path), fps, bool(fast), people
 
     @classmethod
     def from_spec(cls, arg: str, run: RunOptions = RunOptions(), **params) -> "JsonlSource":
@@ -303,7 +310,33 @@ class JsonlSource(Source):
             fh = open(self.path, "rb")
         except OSError as e:
             raise SourceError(f"jsonl: cannot open {self.path}: {e.strerror}") from None
-        return paced(self._read(fh), self.fast, start_ns=getattr(self, "start_at_ns", 0))
+        return paced(self._by_frame(self._read(fh)), self.fast, start_ns=getattr(self, "start_at_ns", 0))
+
+    def _by_frame(self, lines: Iterator[Frame]) -> Iterator[Frame]:
+        """Consecutive lines of one frame index are its people (a file of JsonlSink with
+        --people N): one frame each, the first person's or a people frame of up to N."""
+        group: list[Frame] = []
+        for f in lines:
+            if group and f.frame != group[0].frame:
+                yield self._one(group)
+                group = []
+            group.append(f)
+        if group:
+            yield self._one(group)
+
+    def _one(self, group: list[Frame]) -> Frame:
+        if self.people == 1:
+            if len(group) > 1:
+                self.counters["other_people"] += len(group) - 1      # --people N to replay them
+            g = group[0]
+            if "tracks" in g.meta and "track" not in g.meta:          # a frame of nobody
+                g.meta = {k: v for k, v in g.meta.items() if k not in ("tracks", "persons")}
+            return g
+        persons = [f for f in group if "track" in f.meta][:self.people]
+        self.counters["other_people"] += len(group) - len(persons) - (not persons)
+        g = group[0]
+        base = Frame(g.frame, g.t_ns, g.source, g.layout, g.camera)
+        return pack(base, persons)
 
     def _read(self, fh) -> Iterator[Frame]:
         source = f"jsonl:{self.path}"
@@ -457,7 +490,9 @@ class JsonlSink(FileSink):
         self._open()
         try:
             # several people (stream/people.py): one line per person, each with its meta.track
-            people = unpack(frame) if is_people_frame(frame) and frame.meta["tracks"] else [frame]
+            people = unpack(frame) if is_people_frame(frame) else [frame]
+            if not people:                         # nobody: one line, every keypoint missing
+                people = [frame.copy(arrays={"keypoints2d": empty_keypoints()})]
             line = "\n".join(frame_line(p) for p in people)
         except (TypeError, ValueError) as e:        # meta that JSON cannot hold
             self.reject(f"{self.path} #{frame.frame}", f"not written: {e}")

@@ -205,7 +205,7 @@ def test_per_track_spec_survives_the_process_boundary(tmp_path):
 
 def test_people_option_is_refused_where_a_source_finds_one_person(tmp_path):
     with pytest.raises(graphs.ConfigError, match="finds one person"):
-        graphs.standard_graph(f"jsonl:{tmp_path}/x.jsonl", ["progress"], people=2)
+        graphs.standard_graph(f"mcap:{tmp_path}/x.mcap", ["progress"], people=2)
 
 
 def test_camera_front_end_finds_two_people_and_keeps_them(tmp_path):
@@ -276,3 +276,23 @@ def test_preview_draws_everyone_in_their_track_colour():
     assert [x for x in overlay_lines(frame, {}) if x.startswith("slot")] == [
         "slot 0  track 0  tracked  contact left_toe ON left_heel ON right_toe off right_heel off",
         "slot 1  track 1  tracked  contact left_toe ON left_heel ON right_toe off right_heel off"]
+
+
+def test_a_people_jsonl_file_replays_as_people_or_as_the_first_person(tmp_path):
+    from planted.nodes.jsonl_io import JsonlSink, JsonlSource
+    sink = JsonlSink(str(tmp_path / "p.jsonl"))
+    sink.setup()
+    for i in range(5):
+        people = [_person(i, 4, 0, 500), _person(i, 9, 1, 1200)] if i != 2 else []
+        sink.write(pack(Frame(i, i * 33_000_000), people))
+    sink.teardown()
+    lines = (tmp_path / "p.jsonl").read_text().splitlines()
+    assert len(lines) == 1 + 4 * 2 + 1                         # the header, 2 a frame, 1 for nobody
+    both = list(JsonlSource(str(tmp_path / "p.jsonl"), people=2, fast=True).frames())
+    assert [f.meta["tracks"] for f in both] == [[4, 9], [4, 9], [], [4, 9], [4, 9]]
+    np.testing.assert_array_equal(unpack(both[3])[1]["keypoints2d"], person(1200, 400))
+    src = JsonlSource(str(tmp_path / "p.jsonl"), fast=True)
+    first = list(src.frames())
+    assert [f.frame for f in first] == list(range(5)) and src.counters["other_people"] == 4
+    assert [f.meta.get("track") for f in first] == [4, 4, None, 4, 4]
+    assert not first[2]["keypoints2d"][:, 2].any()            # nobody: every keypoint missing
