@@ -30,9 +30,9 @@ import numpy as np
 from planted.nodes.base import FileSink, Source
 from planted.stream.errors import BadMessage, ConfigError, SourceError
 from planted.stream.layout import FOOT_POINTS, LAYOUTS, to_body25
-from planted.stream.messages import DTYPES, INT64, MAX_ARRAYS, Camera, Frame, empty_keypoints, make_camera, validate
+from planted.stream.messages import DTYPES, INT64, MAX_ARRAYS, Camera, Frame, make_camera, validate
 from planted.stream.options import REQUIRED, RunOptions, option
-from planted.stream.people import MAX_PEOPLE, is_people_frame, pack, unpack
+from planted.stream.people import MAX_PEOPLE, by_frame, recorded, replay_people_option
 from planted.stream.recording import paced
 
 log = logging.getLogger("planted")
@@ -258,9 +258,7 @@ class JsonlSourceOptions:
     path: str = option(REQUIRED, "the .jsonl file (jsonl:FILE)")
     fps: float | None = option(None, 'frame rate when lines have no "t" and the header no fps '
                                      '(default: the run\'s --fps)', "frames/s")
-    people: int = option(1, "a file written with --people N (several lines per frame): 1 replays the first "
-                            "person of each frame (the lowest slot), N > 1 all of them, up to N (docs/people.md)",
-                         "people")
+    people: int = replay_people_option()
 
 
 @dataclass(frozen=True)
@@ -310,33 +308,8 @@ class JsonlSource(Source):
             fh = open(self.path, "rb")
         except OSError as e:
             raise SourceError(f"jsonl: cannot open {self.path}: {e.strerror}") from None
-        return paced(self._by_frame(self._read(fh)), self.fast, start_ns=getattr(self, "start_at_ns", 0))
-
-    def _by_frame(self, lines: Iterator[Frame]) -> Iterator[Frame]:
-        """Consecutive lines of one frame index are its people (a file of JsonlSink with
-        --people N): one frame each, the first person's or a people frame of up to N."""
-        group: list[Frame] = []
-        for f in lines:
-            if group and f.frame != group[0].frame:
-                yield self._one(group)
-                group = []
-            group.append(f)
-        if group:
-            yield self._one(group)
-
-    def _one(self, group: list[Frame]) -> Frame:
-        if self.people == 1:
-            if len(group) > 1:
-                self.counters["other_people"] += len(group) - 1      # --people N to replay them
-            g = group[0]
-            if "tracks" in g.meta and "track" not in g.meta:          # a frame of nobody
-                g.meta = {k: v for k, v in g.meta.items() if k not in ("tracks", "persons")}
-            return g
-        persons = [f for f in group if "track" in f.meta][:self.people]
-        self.counters["other_people"] += len(group) - len(persons) - (not persons)
-        g = group[0]
-        base = Frame(g.frame, g.t_ns, g.source, g.layout, g.camera)
-        return pack(base, persons)
+        return paced(by_frame(self._read(fh), self.people, self.counters), self.fast,
+                     start_ns=getattr(self, "start_at_ns", 0))
 
     def _read(self, fh) -> Iterator[Frame]:
         source = f"jsonl:{self.path}"
@@ -490,10 +463,7 @@ class JsonlSink(FileSink):
         self._open()
         try:
             # several people (stream/people.py): one line per person, each with its meta.track
-            people = unpack(frame) if is_people_frame(frame) else [frame]
-            if not people:                         # nobody: one line, every keypoint missing
-                people = [frame.copy(arrays={"keypoints2d": empty_keypoints()})]
-            line = "\n".join(frame_line(p) for p in people)
+            line = "\n".join(frame_line(p) for p in recorded(frame))
         except (TypeError, ValueError) as e:        # meta that JSON cannot hold
             self.reject(f"{self.path} #{frame.frame}", f"not written: {e}")
             return

@@ -25,7 +25,7 @@ from planted.nodes.base import FileSink, Source
 from planted.stream.errors import ConfigError, SourceError
 from planted.stream.messages import Frame
 from planted.stream.options import REQUIRED, RunOptions, option
-from planted.stream.people import is_people_frame, unpack
+from planted.stream.people import MAX_PEOPLE, by_frame, recorded, replay_people_option
 from planted.stream.recording import (ReadReport, Recorder, iter_records, next_continuation, paced, read_recording,
                                      recording_parts,
                               scan)
@@ -46,6 +46,7 @@ class McapSinkOptions:
 class McapSourceOptions:
     path: str = option(REQUIRED, "the .mcap file (mcap:FILE); its continuations OUT.k.mcap follow")
     topic: str | None = option(None, "the topic to replay (default: the only one, else 'source')")
+    people: int = replay_people_option()
 
 
 class McapSink(FileSink):
@@ -107,7 +108,7 @@ class McapSink(FileSink):
         self.setup()
         topic = self.topic or frame.meta.get("topic") or "frames"
         # several people (stream/people.py): one message per person, each with its meta.track
-        for person in (unpack(frame) if is_people_frame(frame) and frame.meta["tracks"] else [frame]):
+        for person in recorded(frame):
             try:
                 self._rec.write(person, topic)
             except (TypeError, ValueError) as e:        # meta that JSON cannot hold, NaN
@@ -120,12 +121,16 @@ class McapSink(FileSink):
 
 
 class McapSource(Source):
-    """path -- the .mcap file; topic -- which topic to replay; fast -- no pacing."""
+    """path -- the .mcap file; topic -- which topic to replay; people -- a recording made with
+    --people N: 1 replays the first person of each frame, N > 1 people frames of up to N
+    (stream/people.py by_frame); fast -- no pacing."""
     Options = McapSourceOptions
 
-    def __init__(self, path: str, topic: str | None = None, fast: bool = False):
+    def __init__(self, path: str, topic: str | None = None, people: int = 1, fast: bool = False):
         super().__init__()
-        self.path, self.topic, self.fast = Path(path), topic, bool(fast)
+        if type(people) is not int or not 1 <= people <= MAX_PEOPLE:
+            raise ConfigError(f"mcap: people must be an integer in [1, {MAX_PEOPLE}], not {people!r}")
+        self.path, self.topic, self.fast, self.people = Path(path), topic, bool(fast), people
         self.report: ReadReport | None = None
 
     @classmethod
@@ -161,7 +166,8 @@ class McapSource(Source):
             raise SourceError(f"mcap: no file {self.path}")
         parts = self._parts()
         topic = self.topic if self.topic is not None else self._pick_topic(parts)
-        return paced(self._read(topic, parts), self.fast, start_ns=getattr(self, "start_at_ns", 0))
+        return paced(by_frame(self._read(topic, parts), self.people, self.counters), self.fast,
+                     start_ns=getattr(self, "start_at_ns", 0))
 
     def _read(self, topic: str, parts: list[Path]) -> Iterator[Frame]:
         self.reports = [ReadReport(str(p)) for p in parts]

@@ -257,7 +257,7 @@ def standard_graph(source: str, sinks: list[str], params: dict | None = None,
     if people > 1:
         if not hasattr(load_class(SOURCES[kind]).Options, "people"):
             raise ConfigError(f"--people {people}: the {kind} source finds one person; several "
-                              "people come from video:, webcam:, oakd and openpose:")
+                              "people come from video:, webcam:, oakd, openpose: and the recordings of a --people run")
         params.setdefault("source", {})["people"] = people
     many = people > 1
     nodes = {"source": NodeSpec("source", SOURCES[kind], params.pop("source", {}), [], arg)}

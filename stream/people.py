@@ -28,7 +28,10 @@ import collections
 import logging
 from dataclasses import dataclass, field
 
-from .messages import Frame
+from typing import Iterator
+
+from .messages import Frame, empty_keypoints
+from .options import option
 
 log = logging.getLogger("planted")
 
@@ -72,6 +75,48 @@ def pack(base: Frame, persons: list[Frame]) -> Frame:
     arrays = {f"{name}.{i}": a for i, p in enumerate(persons) for name, a in p.arrays.items()}
     camera = next((p.camera for p in persons if p.camera is not None), base.camera)
     return Frame(base.frame, base.t_ns, base.source, base.layout, camera, list(base.hops), arrays, meta)
+
+
+def recorded(f: Frame) -> list[Frame]:
+    """A frame as the JSON-lines and MCAP sinks record it: one frame per person; a people
+    frame of nobody as one frame with every keypoint missing (and meta["tracks"] = [])."""
+    if TRACKS not in f.meta:
+        return [f]
+    return unpack(f) or [f.copy(arrays={"keypoints2d": empty_keypoints()})]
+
+
+def by_frame(frames: Iterator[Frame], n: int, counters) -> Iterator[Frame]:
+    """Recorded frames back (consecutive frames of one index are its people, see recorded):
+    n = 1 the first person of each frame (the lowest slot; the others counted in
+    counters["other_people"]), n > 1 a people frame of up to n."""
+    group: list[Frame] = []
+    for f in frames:
+        if group and f.frame != group[0].frame:
+            yield _regroup(group, n, counters)
+            group = []
+        group.append(f)
+    if group:
+        yield _regroup(group, n, counters)
+
+
+def _regroup(group: list[Frame], n: int, counters) -> Frame:
+    g = group[0]
+    if n == 1:
+        if len(group) > 1:
+            counters["other_people"] += len(group) - 1           # --people N replays them
+        if TRACKS in g.meta and "track" not in g.meta:           # a frame of nobody
+            g.meta = {k: v for k, v in g.meta.items() if k not in (TRACKS, PERSONS)}
+        return g
+    persons = [f for f in group if "track" in f.meta]
+    counters["other_people"] += max(0, len(persons) - n)
+    return pack(Frame(g.frame, g.t_ns, g.source, g.layout, g.camera), persons[:n])
+
+
+def replay_people_option():
+    """The `people` option of the sources that replay recordings (jsonl:, mcap:)."""
+    return option(1, "a recording made with --people N (several lines / messages a frame): 1 replays the "
+                     "first person of each frame (the lowest slot), N > 1 all of them, up to N (docs/people.md)",
+                  "people")
 
 
 def person_tracks(f: Frame) -> list[int]:

@@ -203,11 +203,6 @@ def test_per_track_spec_survives_the_process_boundary(tmp_path):
     assert graphs.load_class(g.nodes["vmc"].cls).per_track_spec("127.0.0.1:40000", 7, 2) == "127.0.0.1:40002"
 
 
-def test_people_option_is_refused_where_a_source_finds_one_person(tmp_path):
-    with pytest.raises(graphs.ConfigError, match="finds one person"):
-        graphs.standard_graph(f"mcap:{tmp_path}/x.mcap", ["progress"], people=2)
-
-
 def test_camera_front_end_finds_two_people_and_keeps_them(tmp_path):
     """Two people in one 1280x720 image (the tai chi performer beside a mirrored copy of
     themselves): both found by the first frame's detector, then followed region by region
@@ -278,20 +273,26 @@ def test_preview_draws_everyone_in_their_track_colour():
         "slot 1  track 1  tracked  contact left_toe ON left_heel ON right_toe off right_heel off"]
 
 
-def test_a_people_jsonl_file_replays_as_people_or_as_the_first_person(tmp_path):
+@pytest.mark.parametrize("kind", ["jsonl", "mcap"])
+def test_a_people_recording_replays_as_people_or_as_the_first_person(tmp_path, kind):
     from planted.nodes.jsonl_io import JsonlSink, JsonlSource
-    sink = JsonlSink(str(tmp_path / "p.jsonl"))
+    from planted.nodes.mcap_io import McapSink, McapSource
+    Sink, Source = (JsonlSink, JsonlSource) if kind == "jsonl" else (McapSink, McapSource)
+    sink = Sink(str(tmp_path / f"p.{kind}"))
     sink.setup()
     for i in range(5):
         people = [_person(i, 4, 0, 500), _person(i, 9, 1, 1200)] if i != 2 else []
         sink.write(pack(Frame(i, i * 33_000_000), people))
     sink.teardown()
-    lines = (tmp_path / "p.jsonl").read_text().splitlines()
-    assert len(lines) == 1 + 4 * 2 + 1                         # the header, 2 a frame, 1 for nobody
-    both = list(JsonlSource(str(tmp_path / "p.jsonl"), people=2, fast=True).frames())
+    if kind == "jsonl":
+        lines = (tmp_path / "p.jsonl").read_text().splitlines()
+        assert len(lines) == 1 + 4 * 2 + 1                     # the header, 2 a frame, 1 for nobody
+    else:
+        assert len(list(read_recording(tmp_path / "p.mcap"))) == 4 * 2 + 1
+    both = list(Source(str(tmp_path / f"p.{kind}"), people=2, fast=True).frames())
     assert [f.meta["tracks"] for f in both] == [[4, 9], [4, 9], [], [4, 9], [4, 9]]
     np.testing.assert_array_equal(unpack(both[3])[1]["keypoints2d"], person(1200, 400))
-    src = JsonlSource(str(tmp_path / "p.jsonl"), fast=True)
+    src = Source(str(tmp_path / f"p.{kind}"), fast=True)
     first = list(src.frames())
     assert [f.frame for f in first] == list(range(5)) and src.counters["other_people"] == 4
     assert [f.meta.get("track") for f in first] == [4, 4, None, 4, 4]
