@@ -200,7 +200,7 @@ class BlazePose:
         return patch[None, :, :, ::-1].astype(np.float32) * (1 / 255.0), a
 
     # --- main entry -------------------------------------------------------------------------
-    def _landmarks(self, image: np.ndarray, roi: Roi, camera: Camera, detected: bool,
+    def landmarks(self, image: np.ndarray, roi: Roi, camera: Camera, detected: bool,
                    tm: dict) -> tuple[PoseResult, Roi] | None:
         """The landmark model on one ROI -> (result, next frame's ROI), or None (no pose flag)."""
         x, a = self.crop(image, roi)
@@ -249,7 +249,7 @@ class BlazePose:
         detected = False
         got = None
         if self._track is not None:                  # tracked ROI first
-            got = self._landmarks(image, self._track, camera, False, tm)
+            got = self.landmarks(image, self._track, camera, False, tm)
             if got is None or not self._accepts(got[0].keypoints2d):
                 if got is not None:
                     self.stats["rejected_jumps"] += 1    # the ROI slid onto someone else
@@ -261,7 +261,7 @@ class BlazePose:
             tm["detect"] = (time.perf_counter() - td) * 1e3
             detected = True
             for roi in self._ranked(rois, image.shape):
-                got = self._landmarks(image, roi, camera, True, tm)
+                got = self.landmarks(image, roi, camera, True, tm)
                 if got is not None and self._accepts(got[0].keypoints2d):
                     break
                 got = None

@@ -65,7 +65,7 @@ class MultiPose:
         t0 = time.perf_counter()
         found: list[tuple[PoseResult, Roi, int]] = []      # (result, next region, track it came from)
         for track, roi in self.regions.items():
-            got = self.pose._landmarks(image, roi, camera, False, tm)
+            got = self.pose.landmarks(image, roi, camera, False, tm)
             self.stats["landmark_runs"] += 1
             if got is not None and tracking.box(got[0].keypoints2d) is not None:
                 found.append((*got, track))
@@ -86,7 +86,7 @@ class MultiPose:
                     break
                 if any(_roi_inside(roi, tracking.box(r.keypoints2d)) for r, _, _ in found):
                     continue                             # someone already found
-                got = self.pose._landmarks(image, roi, camera, True, tm)
+                got = self.pose.landmarks(image, roi, camera, True, tm)
                 self.stats["landmark_runs"] += 1
                 budget -= 1
                 if got is not None and tracking.box(got[0].keypoints2d) is not None:
