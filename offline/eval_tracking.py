@@ -122,6 +122,53 @@ def synthetic_people(seeds: int = 20) -> dict:
     return out
 
 
+def camera_crossing(frames: int = 60, scale: float = 0.6) -> dict:
+    """Real images through the camera front-end with --people 2 (nodes/pose_people.py): the
+    tai chi performer (a 640x720 crop of the take, scaled by `scale`) twice on a grey 1280x720
+    frame; A walks left to right, B (mirrored, lower: nearer) right to left in front of A,
+    covering A for about a third of the take. An identity switch is a track given as A in one
+    frame and as B in another (while their centres are 60 px apart or more); also the frames A
+    is captured in, of those A is not covered by B (centres at least 0.8 crop widths apart)."""
+    from planted.nodes.pose import BlazePose
+    from planted.nodes.pose_people import MultiPose
+    from planted.stream.paths import TAIJI_VIDEO
+    cap = cv2.VideoCapture(str(TAIJI_VIDEO))
+    mp = MultiPose(BlazePose("full"), 2)
+    cw, ch = int(640 * scale), int(720 * scale)
+    cam = Camera.from_fov(1280, 720, 60.0)
+    who: dict[int, set] = {}
+    states: dict[int, list] = {}
+    a_free = a_got = 0
+    for f in range(frames):
+        ok, img = cap.read()
+        if not ok:
+            break
+        crop = cv2.resize(img[:, 320:960], (cw, ch), interpolation=cv2.INTER_AREA)
+        canvas = np.full((720, 1280, 3), 40, np.uint8)
+        xa = int(100 + (1280 - cw - 200) * f / (frames - 1))
+        xb = int(1280 - cw - 100 - (1280 - cw - 200) * f / (frames - 1))
+        canvas[720 - ch - 60:720 - 60, xa:xa + cw] = crop
+        canvas[720 - ch:, xb:xb + cw] = cv2.flip(crop, 1)
+        ca, cb = xa + cw / 2, xb + cw / 2
+        free = abs(ca - cb) >= 0.8 * cw
+        a_free += free
+        for _, track, r, state in mp(canvas, cam)[0]:
+            states.setdefault(track, []).append(state)
+            if r is None:
+                continue
+            x = r.keypoints2d[HIP, 0] if r.keypoints2d[HIP, 2] > 0 else tracking.root_px(r.keypoints2d)[0]
+            name = "A" if abs(x - ca) < abs(x - cb) else "B"
+            a_got += free and name == "A"
+            if abs(ca - cb) >= 60:
+                who.setdefault(track, set()).add(name)
+    cap.release()
+    return {"switches": sum(len(v) - 1 for v in who.values()), "tracks": len(states),
+            "a_share": a_got / max(a_free, 1),
+            "a_states": {s: sum(st.count(s) for t, st in states.items() if who.get(t) == {"A"})
+                         for s in ("new", "tracked", "lost", "reacquired")},
+            "stats": dict(mp.stats)}
+
+
 def run_people(path, n: int, max_frames: int | None = None) -> dict:
     """The standard graph with --people n on the video (direct mode, lossless, a JSON-lines
     sink) -> per track: frames captured, lost, largest 2D hip jump (body sizes) and largest
@@ -264,6 +311,8 @@ def evaluate(path=VIDEO, max_frames: int | None = None, recon: bool = True, log=
     res = {"synthetic": {**synthetic(), **(synthetic_people() if people > 1 else {})}}
     log(f"synthetic (20 seeds): {res['synthetic']}")
     if people > 1:
+        res["camera_crossing"] = camera_crossing()
+        log(f"camera crossing, --people 2: {res['camera_crossing']}")
         res["people"] = run_people(path, people, max_frames)
         log(f"--people {people}: {res['people']}")
     for name, gate in (("before", False), ("after", True)):
@@ -287,6 +336,10 @@ def table(res: dict) -> str:
             lines.append(f"| {label} | {fmt.format(res['before'][key])} | {fmt.format(res['after'][key])} |")
     lines += ["", "| synthetic, 20 seeds | identity switches (frames on B) | frames on A / A visible |", "|---|---|---|"]
     lines += [f"| {k} | {v['switches']} | {v['right_share']:.3f} |" for k, v in res["synthetic"].items()]
+    if "camera_crossing" in res:
+        cc = res["camera_crossing"]
+        lines += [f"| camera crossing (real images, 60 frames), --people 2 | {cc['switches']} | "
+                  f"{cc['a_share']:.3f} (A uncovered) |"]
     if "people" in res:
         pr = res["people"]
         lines += ["", f"--people: {pr['frames']} frames, {pr['fps']:.1f} frames/s end to end (direct mode, one core)", "",

@@ -297,3 +297,15 @@ def test_a_people_recording_replays_as_people_or_as_the_first_person(tmp_path, k
     assert [f.frame for f in first] == list(range(5)) and src.counters["other_people"] == 4
     assert [f.meta.get("track") for f in first] == [4, 4, None, 4, 4]
     assert not first[2]["keypoints2d"][:, 2].any()            # nobody: every keypoint missing
+
+
+def test_camera_front_end_two_people_cross_without_identity_switch():
+    """Real images (offline/eval_tracking.py camera_crossing): B walks in front of A and covers
+    them; A is lost while covered, then reacquired under the same id; no track is ever both."""
+    from planted.offline.eval_tracking import camera_crossing
+    from planted.stream.paths import TAIJI_VIDEO
+    from tests.conftest import need
+    need(TAIJI_VIDEO)
+    res = camera_crossing(frames=40)
+    assert res["switches"] == 0 and res["tracks"] == 2, res
+    assert res["a_states"]["reacquired"] == 1 and res["a_states"]["lost"] > 0 and res["a_share"] > 0.9, res
