@@ -49,6 +49,10 @@ class MultiPose:
         self.reset()
 
     def reset(self) -> None:
+        """Forget regions and tracks (a new take); track ids keep counting, so downstream a new
+        person never continues someone else's state."""
+        old = getattr(self, "tracker", None)
+        self._next_id = old.next_id if old is not None else getattr(self, "_next_id", 0)
         self.tracker: tracking.Tracker | None = None
         self.crowd: tracking.Crowd | None = None
         self.regions: dict[int, Roi] = {}            # chosen track id -> this frame's region
@@ -60,6 +64,7 @@ class MultiPose:
         h, w = image.shape[:2]
         if self.tracker is None:
             self.tracker = tracking.Tracker(self.fps, self.max_speed, self.max_lost_s, (w, h))
+            self.tracker.next_id = self._next_id
             self.crowd = tracking.Crowd(self.tracker, self.n)
         tm: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -96,7 +101,9 @@ class MultiPose:
         tm.setdefault("post", 0.0)
         people = [r.keypoints2d for r, _, _ in found]
         out, self.regions = [], {}
-        for slot, track, k, state in self.crowd.step(people):
+        assigned = self.crowd.step(people)
+        self.tracker.ended.clear()                   # live: ended tracks are not looked at again
+        for slot, track, k, state in assigned:
             res = None
             if k is not None:
                 res, nxt, _ = found[k]

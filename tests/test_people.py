@@ -309,3 +309,24 @@ def test_camera_front_end_two_people_cross_without_identity_switch():
     res = camera_crossing(frames=40)
     assert res["switches"] == 0 and res["tracks"] == 2, res
     assert res["a_states"]["reacquired"] == 1 and res["a_states"]["lost"] > 0 and res["a_share"] > 0.9, res
+
+
+def test_camera_front_end_track_ids_keep_counting_after_a_reset():
+    """A reset (a new take) forgets the tracks, not the ids: downstream, the next person must
+    not continue the state of someone who had the same id."""
+    from planted.nodes import tracking
+    from planted.nodes.pose_people import MultiPose
+
+    class NoModel:                                   # finds nobody: only the policy runs
+        def landmarks(self, *a):
+            return None
+
+        def detect_all(self, image):
+            return []
+    mp = MultiPose(NoModel(), 2)
+    mp.tracker = tracking.Tracker(30.0)
+    mp.crowd = tracking.Crowd(mp.tracker, 2)
+    mp.crowd.step([person(500, 400), person(1200, 400)])     # tracks 0 and 1
+    mp.reset()
+    mp(np.zeros((720, 1280, 3), np.uint8), None)
+    assert mp.tracker.next_id == 2
