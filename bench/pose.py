@@ -257,7 +257,7 @@ def people_section(pose: BlazePose, frames: int, people: int, model: str) -> Non
                 how = "lossless, as fast as it goes" if fast else "paced at 30 fps, live flow"
                 ok = "" if fast else ("  (meets >= 30)" if (sink["fps"] or 0) >= 29.5 and r.total("drops") == 0
                                       else "  (MISSES 30 fps)")
-                print(f"whole graph, {n} {'person' if n == 1 else 'people'} in view and captured, {how} "
+                print(f"whole graph, {n} {'person' if n == 1 else 'people'} in view, {how} "
                       f"(load {load:.1f}): camera-to-output {sink['fps']} frames/s at the sink, {sink['in']} "
                       f"frames out, {r.total('drops')} dropped; pose {r.nodes['source']['fps']} frames/s, "
                       f"recon proc p50 {recon['proc'][0]:.1f} ms{ok}")
