@@ -67,7 +67,7 @@ LIMITS = {"keypoints2d": 1e6, "keypoints3d": 1e4, "joints": 1e4, "root": 1e4, "r
           "contacts": 1.0}
 # meta keys that nodes read, and the type each must have
 META_TYPES = {"lag_frames": int, "topic": str, "keypoints3d_depth": bool, "joint_names": list,
-              "tracking": str, "track": int}
+              "tracking": str, "track": int, "tracks": list, "persons": list}
 # the performer's tracking state per frame (nodes/tracking.py STATES; the VMC tracking status)
 TRACKING_STATES = ("none", "new", "tracked", "lost", "reacquired")
 
@@ -200,6 +200,22 @@ def check_meta(meta) -> str | None:
         names = meta.get("joint_names", ())
         if not all(type(n) is str for n in names):
             return "meta joint_names holds a non-string"
+        if "tracks" in meta:                 # a people frame (stream/people.py)
+            return _check_people(meta["tracks"], meta.get("persons", ()))
+    return None
+
+
+def _check_people(tracks, persons) -> str | None:
+    """Why a people frame's meta is bad: track ids, and one meta map per person, each as
+    check_meta wants it (the per-track nodes read them)."""
+    if not all(type(t) is int and -1 <= t < 2**31 for t in tracks):
+        return "meta tracks holds something that is not a track id in [-1, 2^31)"
+    if len(persons) != len(tracks) or not all(type(p) is dict and "tracks" not in p for p in persons):
+        return "meta persons is not one map per entry of meta tracks"
+    for i, p in enumerate(persons):
+        why = check_meta(p)
+        if why is not None:
+            return f"meta persons[{i}]: {why[5:]}"
     return None
 
 

@@ -330,3 +330,15 @@ def test_camera_front_end_track_ids_keep_counting_after_a_reset():
     mp.reset()
     mp(np.zeros((720, 1280, 3), np.uint8), None)
     assert mp.tracker.next_id == 2
+
+
+@pytest.mark.parametrize("meta, why", [
+    ({"tracks": ["a"], "persons": [{}]}, "not a track id"),
+    ({"tracks": [1, 2], "persons": [{}]}, "one map per entry"),
+    ({"tracks": [1], "persons": [{"tracking": "gone"}]}, r"persons\[0\]: tracking 'gone'"),
+    ({"tracks": [1], "persons": [{"lag_frames": "3"}]}, r"persons\[0\]: lag_frames is str"),
+])
+def test_a_malformed_people_frame_is_rejected_at_the_edge(meta, why):
+    from planted.stream.errors import BadMessage
+    with pytest.raises(BadMessage, match=why):
+        decode(encode(Frame(0, 0, meta=meta)))
