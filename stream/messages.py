@@ -334,9 +334,10 @@ def validate(f: Frame, where: str = "frame") -> Frame:
         dtname = _dtname(a.dtype)
         if dtname not in DTYPES:
             raise BadMessage(w, f"{name} has dtype {dtname}")
-        if name in FIXED:
-            shape, dtype = FIXED[name]
-            if name.startswith("keypoints"):
+        fixed = _fixed(name)
+        if fixed is not None:
+            shape, dtype = FIXED[fixed]
+            if fixed.startswith("keypoints"):
                 shape = (k, 3)
             ok = a.ndim == len(shape) and all(s is None or s == n for s, n in zip(shape, a.shape))
             if not ok or dtname != dtype:
@@ -344,13 +345,27 @@ def validate(f: Frame, where: str = "frame") -> Frame:
                 raise BadMessage(w, f"{name} is {a.dtype.name}{list(a.shape)}, want {dtype}[{want}]")
         if a.dtype.kind == "f":
             _check_floats(name, a, w)
-    kp2 = f.arrays.get("keypoints2d")
-    if kp2 is not None and not _conf_ok(kp2[:, 2]):      # NaN was refused above
-        raise BadMessage(w, "keypoints2d confidence outside [0, 1]")
+    for name in _kp2_names(f.arrays):
+        if not _conf_ok(f.arrays[name][:, 2]):           # NaN was refused above
+            raise BadMessage(w, f"{name} confidence outside [0, 1]")
     return f
 
 
 _MAX, _MIN = np.maximum.reduce, np.minimum.reduce
+
+
+def _fixed(name: str) -> str | None:
+    """The fixed name whose rules an array follows: its own, or NAME for a people frame's
+    NAME.I (stream/people.py); None for a free array."""
+    if name in FIXED:
+        return name
+    base, dot, slot = name.rpartition(".")
+    return base if dot and base in FIXED and slot.isdigit() else None
+
+
+def _kp2_names(arrays: dict) -> list:
+    """keypoints2d, and a people frame's keypoints2d.I."""
+    return [n for n in arrays if n == "keypoints2d" or n.startswith("keypoints2d.") and _fixed(n)]
 
 
 def _check_floats(name: str, a: np.ndarray, where: str) -> None:
@@ -358,6 +373,8 @@ def _check_floats(name: str, a: np.ndarray, where: str) -> None:
     For those a max and a min do both: NaN propagates through them and fails the bound
     (keypoints2d's confidence column, in [0, 1], is within its bound too)."""
     lim = LIMITS.get(name)
+    if lim is None and "." in name:                      # a people frame's NAME.I
+        lim = LIMITS.get(_fixed(name) or "")
     if lim is None:
         if not _finite(a):
             raise BadMessage(where, f"{name} holds NaN or inf")
@@ -422,7 +439,7 @@ class _Plan:
         self.layout, self.specs = layout, [[n, d, list(sh)] for n, d, sh in specs]
         self.arrays = [(n, _wire_dtype(d), math.prod(sh) * _wire_dtype(d).itemsize, d) for n, d, sh in specs]
         self.floats = [n for n, a in f.arrays.items() if a.dtype.kind == "f"]    # validate's order
-        self.kp2 = "keypoints2d" in f.arrays
+        self.kp2 = _kp2_names(f.arrays)
 
 
 _GOOD_CAM: list = [None]   # the last camera that passed check_camera (msgpack gives a list)
@@ -513,8 +530,9 @@ def decode(parts: list, where: str = "message", max_bytes: int = MAX_MESSAGE_BYT
         return f
     for name in plan.floats:
         _check_floats(name, arrays[name], f"{where} #{f.frame}")
-    if plan.kp2 and not _conf_ok(arrays["keypoints2d"][:, 2]):
-        raise BadMessage(f"{where} #{f.frame}", "keypoints2d confidence outside [0, 1]")
+    for name in plan.kp2:
+        if not _conf_ok(arrays[name][:, 2]):
+            raise BadMessage(f"{where} #{f.frame}", f"{name} confidence outside [0, 1]")
     return f
 
 

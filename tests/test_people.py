@@ -342,3 +342,17 @@ def test_a_malformed_people_frame_is_rejected_at_the_edge(meta, why):
     from planted.stream.errors import BadMessage
     with pytest.raises(BadMessage, match=why):
         decode(encode(Frame(0, 0, meta=meta)))
+
+
+@pytest.mark.parametrize("name, a, why", [
+    ("keypoints2d.1", np.zeros((3, 3), np.float32), r"keypoints2d.1 is float32\[3, 3\]"),
+    ("joints.0", np.full((25, 3), 1e9, np.float32), "beyond"),
+    ("keypoints2d.0", np.full((25, 3), 2.0, np.float32), "keypoints2d.0 confidence outside"),
+])
+def test_a_people_frames_arrays_follow_the_fixed_rules(name, a, why):
+    from planted.stream.errors import BadMessage
+    f = pack(Frame(0, 0), [_person(0, 3, 0, 500), _person(0, 4, 1, 900)])
+    f.arrays[name] = a
+    with pytest.raises(BadMessage, match=why):
+        decode(encode(f))
+    decode(encode(pack(Frame(0, 0), [_person(0, 3, 0, 500)])))        # a good one passes
