@@ -153,12 +153,20 @@ class PerTrack:
     # --- the node interface -----------------------------------------------------------
     @property
     def counters(self) -> collections.Counter:
-        """Own counts, every live instance's and those of the instances already ended."""
+        """Own counts, every live instance's and those of the instances already ended, summed;
+        a percentile or maximum (a key with _p50, _p99 or _max) is the largest of them."""
         total = self._own + self._ended
         for n in self.nodes.values():
-            total.update(n.counters)
-        total["tracks"] = self._own["tracks"]
+            self._add(total, n.counters)
         return total
+
+    @staticmethod
+    def _add(total: collections.Counter, counts) -> None:
+        for k, v in counts.items():
+            if "_p50" in k or "_p99" in k or "_max" in k:
+                total[k] = max(total.get(k, v), v)
+            else:
+                total[k] += v
 
     @counters.setter
     def counters(self, value) -> None:
@@ -203,7 +211,7 @@ class PerTrack:
             try:
                 node.teardown()
             finally:
-                self._ended.update(node.counters)
+                self._add(self._ended, node.counters)
 
     @property
     def held_back(self) -> int:
@@ -227,7 +235,7 @@ class PerTrack:
             self._took(track, node.flush() or [])
         finally:
             node.teardown()
-            self._ended.update(node.counters)
+            self._add(self._ended, node.counters)
         self.last_out.pop(track, None)
         for p in self.pending.values():
             p.expect.discard(track)

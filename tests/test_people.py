@@ -72,6 +72,9 @@ def test_per_track_keeps_one_node_per_track_and_merges_in_order():
     # each person's frames came from its own instance
     assert len({p.meta["by"] for f in out for p in unpack(f) if p.meta["track"] == 0}) == 1
     assert pt.counters["seen"] == 10 and pt.counters["tracks"] == 2
+    pt.nodes[0].counters["e2e_latency_p50_us"] = 70
+    pt._ended["e2e_latency_p50_us"] = 90
+    assert pt.counters["e2e_latency_p50_us"] == 90          # a percentile: the largest, not a sum
     assert 1 not in pt.nodes                                 # track 1 ended at frame 4: flushed, torn down
 
 
