@@ -254,6 +254,9 @@ def standard_graph(source: str, sinks: list[str], params: dict | None = None,
     people frames travel as one message per frame (stream/people.py)."""
     params = {k: dict(v) for k, v in (params or {}).items()}
     kind, arg = split_spec(source, SOURCES, "source")
+    asked = params.get("source", {}).get("people", 1)
+    if type(asked) is int and asked > people:     # --param source.people=N is --people N
+        people = asked
     if people > 1:
         if not hasattr(load_class(SOURCES[kind]).Options, "people"):
             raise ConfigError(f"--people {people}: the {kind} source finds one person; several "

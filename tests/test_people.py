@@ -200,6 +200,8 @@ def test_per_track_spec_survives_the_process_boundary(tmp_path):
         node = graphs.NodeSpec(**g.nodes[name].to_dict()).build()
         assert isinstance(node, PerTrack), name
     assert graphs.NodeSpec(**g.nodes["source"].to_dict()).build().people == 3
+    same = graphs.standard_graph(f"openpose:{tmp_path}", ["progress"], {"source": {"people": 2}})
+    assert same.nodes["recon"].per_track                 # --param source.people=2 is --people 2
     bvh = g.nodes["bvh"]
     assert type(graphs.load_class(bvh.cls).per_track_spec(bvh.spec, 7, 1)) is str
     assert graphs.load_class(bvh.cls).per_track_spec(f"{tmp_path}/m.bvh", 7, 1) == f"{tmp_path}/m.track7.bvh"
