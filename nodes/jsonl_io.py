@@ -396,6 +396,7 @@ class JsonlSink(FileSink):
 
     Restarted by the supervisor (restart_count > 0), it appends to what the crashed
     incarnation wrote, after cutting a half-written last line: no second header, nothing lost."""
+    takes_people = True             # writes a people frame itself (stream/people.py)
     kind = "jsonl"
     Options = JsonlSinkOptions
     emits = ()

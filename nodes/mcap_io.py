@@ -58,6 +58,7 @@ class McapSink(FileSink):
     Restarted by the supervisor, it cannot append (the crashed writer left no footer): it
     records into the next numbered file OUT.k.mcap, which names the part it follows, and
     McapSource / `planted info` read OUT.mcap and its continuations in order."""
+    takes_people = True             # writes a people frame itself (stream/people.py)
     kind = "mcap"
     Options = McapSinkOptions
 

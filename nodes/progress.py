@@ -20,6 +20,7 @@ class ProgressOptions:
 
 class ProgressSink(Sink):
     """Redraws at most `hz` times a second; a bar when the total is known, a counter otherwise."""
+    takes_people = True             # writes a people frame itself (stream/people.py)
     Options = ProgressOptions
 
     def __init__(self, total: int = 0, hz: float = 10.0, width: int = 30, **params):

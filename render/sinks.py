@@ -80,6 +80,7 @@ class WebOptions:
 class RenderSink(Sink):
     """Base: owns a RenderLoop. width, height -- image size in px; lossless -- render every
     frame (blocking write) instead of latest-wins."""
+    takes_people = True             # draws everyone of a people frame (stream/people.py)
     lossless = False
 
     def __init__(self, width: int = 1280, height: int = 720, **params):

@@ -221,6 +221,21 @@ def check_nodes(g: Graph, where: str) -> None:
             raise ConfigError(f"{where} [nodes.{name}]: {s.cls} {what}")
         if hasattr(klass, "Options"):           # every planted node declares them (typed options)
             options.check(klass.Options, s.params, f"{where} [nodes.{name}]")
+    _check_people(g, where)
+
+
+def _check_people(g: Graph, where: str) -> None:
+    """Downstream of a source with people = N > 1 every node takes a people frame: one
+    instance per track (per_track), or a sink that handles everyone itself (takes_people)."""
+    many = {n for n, s in g.nodes.items() if not s.inputs and isinstance(s.params.get("people"), int)
+            and s.params["people"] > 1}
+    for name, s in g.nodes.items():           # topological order: upstream first
+        if not s.inputs or not many & set(s.inputs):
+            continue
+        many.add(name)
+        if not s.per_track and not getattr(load_class(s.cls), "takes_people", False):
+            raise ConfigError(f"{where} [nodes.{name}]: its input carries several people a frame "
+                              f"(people > 1 upstream) and {s.cls} reads one: set per_track = true")
 
 
 def load(path: str | Path, check_classes: bool = True) -> Graph:

@@ -361,3 +361,14 @@ def test_a_people_frames_arrays_follow_the_fixed_rules(name, a, why):
     with pytest.raises(BadMessage, match=why):
         decode(encode(f))
     decode(encode(pack(Frame(0, 0), [_person(0, 3, 0, 500)])))        # a good one passes
+
+
+def test_a_graph_file_with_several_people_needs_per_track_stages(tmp_path):
+    nodes = {"source": {"class": "planted.nodes.openpose_source:OpenPoseSource", "spec": str(tmp_path),
+                        "params": {"people": 2}},
+             "cleanup": {"class": "planted.nodes.cleanup:CleanupNode", "inputs": ["source"]},
+             "out": {"class": "planted.nodes.jsonl_io:JsonlSink", "inputs": ["cleanup"], "spec": "x.jsonl"}}
+    with pytest.raises(graphs.ConfigError, match=r"\[nodes.cleanup\]: its input carries several people"):
+        graphs.from_dict({"nodes": nodes})
+    nodes["cleanup"]["per_track"] = True
+    graphs.from_dict({"nodes": nodes})                          # the JSON-lines sink takes people itself
