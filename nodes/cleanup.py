@@ -19,6 +19,8 @@ Gap filling. A keypoint is missing when its confidence is 0 (a 3D row: when it i
   - A filled keypoint's confidence is filled_conf_scale (0.5) times the confidence of the
     observation it came from (for interpolation: the smaller of the two ends), so it is
     always below what a detection of the same quality would have, and > 0.
+Left/right swaps. Before anything else, a body part (legs, arms, face) that the detector read
+  mirrored is swapped back, the 2D and the 3D each judged on its own (nodes/_unflip.py; `unflip`).
 Filtering. OneEuro (nodes/oneeuro.py) on x, y of every present 2D keypoint and x, y, z of
   every present 3D row, driven by t_ns: a repeated or backwards timestamp holds the
   previous output, a step over reset_gap_s restarts the filters, a missing keypoint
@@ -41,7 +43,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from planted.nodes.base import Node
+from planted.nodes._unflip import FlipGuard, swap_rows
 from planted.nodes.oneeuro import OneEuro
+from planted.stream.layout import LAYOUTS
 from planted.stream.messages import Frame
 from planted.stream.options import option
 
@@ -70,6 +74,7 @@ class CleanupParams:
     min_cutoff_3d_hz, beta_3d, d_cutoff_3d_hz -- OneEuro for 3D (m); None: layout default
     reset_gap_s       -- a timestamp step longer than this restarts the filters
     smooth            -- False: gap filling only
+    unflip            -- undo a detector's left/right swap of a body part (nodes/_unflip.py)
     layout            -- layout whose defaults apply
     """
     max_gap_frames: int = option(3, "longest gap that is filled; 0 turns filling off", "frames")
@@ -87,6 +92,8 @@ class CleanupParams:
     d_cutoff_3d_hz: float | None = option(None, "OneEuro 3D: cutoff of the speed estimate (none: layout default)", "Hz")
     reset_gap_s: float = option(0.5, "a timestamp step longer than this restarts the filters", "s")
     smooth: bool = option(True, "false: gap filling only, no OneEuro")
+    unflip: bool = option(True, "swap back a body part the detector read mirrored (left as right), "
+                                "judged against the previous frame (nodes/_unflip.py)")
     layout: str = option("BODY_25", "the layout whose defaults apply (default: the first frame's)",
                          choices=tuple(LAYOUT_DEFAULTS))
 
@@ -229,15 +236,25 @@ class Cleaner:
         f2 = (p.min_cutoff_hz, p.beta, p.d_cutoff_hz) if p.smooth else None
         f3 = (p.min_cutoff_3d_hz, p.beta_3d, p.d_cutoff_3d_hz) if p.smooth else None
         self.c2, self.c3 = _Channel(p, f2), _Channel(p, f3)
+        on = p.unflip and p.layout in LAYOUTS
+        self.guard = (FlipGuard(LAYOUTS[p.layout]), FlipGuard(LAYOUTS[p.layout])) if on else None   # 2D, 3D
         self.buf: collections.deque = collections.deque()
 
     def reset(self) -> None:
         self.c2.reset()
         self.c3.reset()
         self.buf.clear()
+        if self.guard is not None:
+            for g in self.guard:
+                g.reset()
 
     def push(self, kp2d, kp3d, t_ns, frame: int, payload=None) -> list[tuple]:
         kp2d = np.asarray(kp2d, np.float64)
+        if self.guard is not None and kp2d.shape[-2] == len(self.guard[0].mirror):
+            kp2d = swap_rows(kp2d, self.guard[0](kp2d[..., :2], kp2d[..., 2] > 0))
+            if kp3d is not None:
+                kp3d = np.asarray(kp3d, np.float64)
+                kp3d = swap_rows(kp3d, self.guard[1](kp3d, (kp3d != 0).any(-1)))
         conf = kp2d[..., 2]
         r2 = (kp2d[..., :2], conf > 0, conf)
         if kp3d is None:
@@ -358,7 +375,11 @@ class CleanupNode(Node):
         if c.buf and c.buf[-1][0][0].shape[0] != kp2.shape[0]:     # K changed: start over
             held += self._finish(c.flush())
             c.reset()
-        return held + self._finish(c.push(kp2, kp3, frame.t_ns, frame.frame, frame))
+        n0 = sum(g.swapped for g in c.guard) if c.guard is not None else 0
+        done = c.push(kp2, kp3, frame.t_ns, frame.frame, frame)
+        if c.guard is not None:       # body parts read mirrored (2D, 3D), swapped back
+            self.counters["lr_swapped"] += sum(g.swapped for g in c.guard) - n0
+        return held + self._finish(done)
 
     def flush(self) -> list[Frame]:
         return [] if self.cleaner is None else self._finish(self.cleaner.flush())
