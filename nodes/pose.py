@@ -311,10 +311,9 @@ class BlazePose:
         c, s = math.cos(roi.rotation), math.sin(roi.rotation)
         world = out["Identity_4"].reshape(39, 3)[:N_LM].astype(np.float64)
         world[:, :2] = world[:, :2] @ np.array([[c, -s], [s, c]]).T  # undo the crop rotation
-        t_m = fit_translation(world, kp33[:, :2], conf, camera)
+        cam = place_world(world, kp33[:, :2], conf, camera)
         kp3 = np.zeros((N_LM, 4), np.float32)
-        if t_m is not None:
-            cam = world + t_m
+        if cam is not None:
             kp3[:, :3], kp3[:, 3] = cam, (cam[:, 2] > 0.05)         # a point behind the lens is noise
         presence = float(out["Identity_1"].ravel()[0])
         k3 = to_body25(kp3, "BLAZEPOSE_33")
@@ -349,6 +348,33 @@ def refine_from_heatmap(xy: np.ndarray, hm: np.ndarray, kernel: int = 7,
     out = xy.copy()
     out[ok] = np.column_stack([mx, my])[ok] / HM_SIZE
     return out
+
+
+def ray_rotation(direction: np.ndarray) -> np.ndarray:
+    """(3, 3) the rotation taking the optical axis (0, 0, 1) onto `direction` (3,), about their
+    common perpendicular (no roll)."""
+    d = np.asarray(direction, np.float64) / max(np.linalg.norm(direction), 1e-12)
+    v = np.array([-d[1], d[0], 0.0])                # (0, 0, 1) x d
+    s, c = np.linalg.norm(v), d[2]
+    if s < 1e-9:
+        return np.eye(3)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx * ((1.0 - c) / s ** 2)
+
+
+def place_world(world_m: np.ndarray, uv_px: np.ndarray, w: np.ndarray, camera: Camera) -> np.ndarray | None:
+    """(N, 3) camera-frame landmarks: the world landmarks turned onto the viewing ray, then
+    translated (`fit_translation`). BlazePose gives the 3D as seen from straight ahead of its
+    crop: a person off the image centre is seen along a ray turned from the optical axis, and
+    the pose placed without that turn disagrees with its own 2D by the ray's angle (on the real
+    4-camera take this made the fit worse than its input; turned: eval real video, K, live
+    PA-MPJPE 82.6 -> 81.8 mm, docs/eval-real.md). None where no translation fits."""
+    t = fit_translation(world_m, uv_px, w, camera)
+    if t is None:
+        return None
+    turned = world_m @ ray_rotation(t).T
+    t = fit_translation(turned, uv_px, w, camera)
+    return None if t is None else turned + t
 
 
 def fit_translation(world_m: np.ndarray, uv_px: np.ndarray, w: np.ndarray, camera: Camera,

@@ -151,16 +151,15 @@ def blazepose_video(v: int, frames: int | None = None, log=print) -> dict:
 
 
 def video_kp3d(bp: dict, camera: Camera) -> np.ndarray:
-    """Camera-frame BODY_25 3D for these intrinsics: BlazePose's translation fit, as the video
-    source does it (nodes/pose.py BlazePose._decode)."""
-    from planted.nodes.pose import fit_translation
+    """Camera-frame BODY_25 3D for these intrinsics: BlazePose's placement, as the video
+    source does it (nodes/pose.py BlazePose._decode: turned onto the viewing ray, translated)."""
+    from planted.nodes.pose import place_world
     out = np.zeros(bp["kp2d"].shape, np.float32)
     for f, (lm, world) in enumerate(zip(bp["landmarks"], bp["world"].astype(np.float64))):
-        t = fit_translation(world, lm[:, :2], lm[:, 2], camera)
-        if t is None:
+        cam = place_world(world, lm[:, :2], lm[:, 2], camera)
+        if cam is None:
             continue
         kp3 = np.zeros((len(lm), 4), np.float32)
-        cam = world + t
         kp3[:, :3], kp3[:, 3] = cam, cam[:, 2] > 0.05
         k3 = to_body25(kp3, "BLAZEPOSE_33")
         out[f] = np.where(k3[:, 3:] > 0, k3[:, :3], 0.0)

@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from planted.nodes.pose import (BlazePose, Roi, fit_translation, refine_from_heatmap, ssd_anchors)
+from planted.nodes.pose import (BlazePose, Roi, fit_translation, place_world, ray_rotation, refine_from_heatmap,
+                                ssd_anchors)
 from planted.stream.layout import INDEX
 from planted.stream.messages import Camera
 from planted.stream.paths import SHARED_DATA
@@ -78,6 +79,25 @@ def test_translation_fit_recovers_a_known_offset():
     t = fit_translation(world, uv, np.ones(33), cam)
     assert np.allclose(t, t_true, atol=1e-6)
     assert fit_translation(world, uv, np.zeros(33), cam) is None
+
+
+def test_world_landmarks_are_turned_onto_the_viewing_ray():
+    """A person off the image centre, whose 3D is given as seen from straight ahead (what
+    BlazePose's crop sees): turned onto the ray, the placed pose is the true one and lies on
+    its 2D; translated only, it is off by the ray's angle (20 degrees here)."""
+    rng = np.random.default_rng(1)
+    cam = Camera.from_fov(1280, 720, 60)
+    ahead = rng.normal(0, 0.3, (33, 3))
+    t_true = np.array([1.2, -0.3, 3.0])
+    true = ahead @ ray_rotation(t_true).T + t_true
+    uv = np.column_stack([cam.fx * true[:, 0] / true[:, 2] + cam.cx, cam.fy * true[:, 1] / true[:, 2] + cam.cy])
+    placed = place_world(ahead, uv, np.ones(33), cam)
+    shifted = ahead + fit_translation(ahead, uv, np.ones(33), cam)
+    rel = lambda p: p - p.mean(0)                                          # noqa: E731
+    assert np.abs(rel(placed) - rel(true)).max() < 0.01
+    assert np.abs(rel(shifted) - rel(true)).max() > 0.1
+    assert np.allclose(ray_rotation(t_true) @ [0, 0, 1], t_true / np.linalg.norm(t_true))
+    assert np.allclose(ray_rotation([0, 0, 2.0]), np.eye(3))
 
 
 def test_empty_image_has_no_person(pose):
