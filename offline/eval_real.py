@@ -129,12 +129,14 @@ def evaluate(cams=(0, 1, 2, 3), sources=("json", "video"), frames: int | None = 
                 if intr == "K+floor":
                     given.update(camera_height_m=true_h, camera_pitch_deg=true_pitch)
                 runs = res["runs"].setdefault(key, {m: [] for m in METHOD_ORDER})
+                scored = None
                 if source == "json":
                     camera, kp3 = None, None            # OpenPose JSON carries no intrinsics
                     runs["raw"].append(raw_px(kp2, ref, view, offset))
                 else:
                     camera = Camera.from_fov(w, h, 60.0) if intr == "none" else view.camera
                     kp3 = video_kp3d(bp, camera)
+                    scored = np.any(kp3 != 0, axis=(0, 2))      # BlazePose has no small toes
                     m = raw_metrics(kp3, ref, view, offset)
                     m.update(raw_px(kp2, ref, view, offset))
                     runs["raw"].append(m)
@@ -144,7 +146,7 @@ def evaluate(cams=(0, 1, 2, 3), sources=("json", "video"), frames: int | None = 
                     if intr == "none":
                         res["contacts"].setdefault((source, mode), []).append(contact_scores(prob, state, ref, offset))
                     for name, o in zip((f"stage1 {mode}", mode), outs):
-                        m = run_metrics(o["world"], o["cam"], ref, view, offset, K=o["K"])
+                        m = run_metrics(o["world"], o["cam"], ref, view, offset, K=o["K"], scored=scored)
                         fl = o["floor"] or {}
                         m["cam_h_err"] = fl.get("height_m", np.nan) - true_h
                         m["pitch_err"] = fl.get("pitch_deg", np.nan) - true_pitch

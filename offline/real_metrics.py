@@ -56,22 +56,28 @@ def segment_scale(pred: np.ndarray, ref: np.ndarray) -> float:
 
 
 def run_metrics(world_up: np.ndarray, cam: np.ndarray, ref: Reference, view, offset: int,
-                world_is_lab: bool = False, K=None) -> dict:
+                world_is_lab: bool = False, K=None, scored: np.ndarray | None = None) -> dict:
     """Sums and counts, pooled later. world_up: (F, 25, 3) in the output's world frame (Y up,
     floor y = 0), or the lab frame (Z up) when world_is_lab (raw input through the true camera).
     cam: (F, 25, 3) camera frame; K: (fx, fy, cx, cy) the run projected with (default: the
-    calibration's). Frame f of the run is reference frame f - offset."""
+    calibration's). Frame f of the run is reference frame f - offset. scored: (25,) bool, the
+    joints PA-MPJPE and MPJPE average over (those the raw input has: BlazePose has no small
+    toes, and an output scored on joints its input lacks is not compared like with like);
+    the per-joint table keeps every joint."""
     F = min(len(cam) - offset, len(ref.X_m))
     cam, world_up = cam[offset:offset + F], world_up[offset:offset + F]
     X = ref.X_m[:F]
     ref_cam = X @ view.R.T + view.t_m
     m = {}
     paj = pa_errors(cam, ref_cam, per_joint=True)                      # (F, 25)
+    m["pa_joint"] = (np.nansum(paj, 0), np.isfinite(paj).sum(0))
+    cam_s = cam if scored is None else np.where(scored[:, None], cam, np.nan)
+    if scored is not None:
+        paj = pa_errors(cam_s, ref_cam, per_joint=True)
     with np.errstate(all="ignore"):
         pa = np.nanmean(paj, 1)
     m["pa_mpjpe"] = (np.nansum(pa), np.isfinite(pa).sum())
-    m["pa_joint"] = (np.nansum(paj, 0), np.isfinite(paj).sum(0))
-    rel = rel_errors(cam, ref_cam)
+    rel = rel_errors(cam_s, ref_cam)
     m["mpjpe"] = (np.nansum(rel), np.isfinite(rel).sum())
     # 2D: the output projected through the intrinsics it used vs the reference projected (px).
     c = view.camera
