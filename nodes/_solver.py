@@ -20,7 +20,8 @@ confidence, 3D keypoint consistency (absolute camera-frame or root-relative), bo
 branch rigidity (keeps the pose representable by models/skeleton), acceleration smoothness,
 a weak velocity prior (bridges frames with no person), closeness of emitted frames.
 Stage 2: the same plus zero velocity of foot points in contact in two consecutive frames
-(world or image space), a floor term holding them at height 0 and a no-penetration term.
+(world or image space), the root's motion tied to a planted foot through the 3D keypoints,
+a floor term holding them at height 0 and a no-penetration term.
 """
 from __future__ import annotations
 
@@ -76,7 +77,10 @@ class Weights:
     sigma_emit_foot_m -- an emitted foot point that was locked stays exactly where it was shown
     sigma_zv_m    -- zero velocity of a foot point in contact, scaled by w_zv
     w_zv          -- zero-velocity weight (paper: 0.5)
-    sigma_floor_m -- contacting foot points towards height 0 (loose: the floor is an estimate)
+    sigma_tie_m   -- over a locked step, the root's displacement against the change of the observed
+                     root-to-foot vector (the body's depth tied to the planted foot; 0: off; Huber).
+                     Synthetic novel / test two-stage PA-MPJPE 43.2 / 43.3 -> 42.7 / 42.8 mm,
+                     skate 2.90 / 3.27 -> 2.78 / 3.26 (docs/recon.md)
     sigma_pen_m   -- no foot point below the floor
     huber         -- robust 2D/3D observation residuals beyond this many sigmas (IRLS)
     damping       -- Marquardt damping (times diag(J^T J)) of stage 1
@@ -93,6 +97,7 @@ class Weights:
     sigma_emit_foot_m: float = 0.001
     sigma_zv_m: float = 0.001
     w_zv: float = 0.5
+    sigma_tie_m: float = 0.01
     sigma_floor_m: float = 0.03
     sigma_pen_m: float = 0.003
     huber: float = 2.5
@@ -301,6 +306,24 @@ def _contact_terms(x: np.ndarray, pb: Problem) -> list[Term]:
         else:
             out.append(Term((x[t, k] - x[t - 1, k]) * s[:, None],
                             [(_base(t, k), _eye(s, len(t))), (_base(t - 1, k), _eye(-s, len(t)))]))
+    if w.sigma_tie_m > 0 and pb.mask3d.any():
+        # The body's motion tied to a planted foot: over a locked step (t-1, t) the root moves as
+        # the observed root-to-foot vector changes (the foot stands still), not as the 2D scale
+        # of the body says (that wanders in depth at lag 0 and the locked leg absorbed it).
+        root = sk.ROOT
+        t, f = np.nonzero(pb.zv[1:] > 0)
+        t = t + 1
+        k = FOOT[f]
+        ok = pb.mask3d[t, k] & pb.mask3d[t - 1, k] & pb.mask3d[t, root] & pb.mask3d[t - 1, root]
+        t, f, k = t[ok], f[ok], k[ok]
+        if len(t):
+            rt = np.full(len(t), root)
+            d = (pb.obs3d_m[t, rt] - pb.obs3d_m[t, k]) - (pb.obs3d_m[t - 1, rt] - pb.obs3d_m[t - 1, k])
+            s = np.sqrt(pb.zv[t, f]) / w.sigma_tie_m
+            r = ((x[t, rt] - x[t - 1, rt]) - d) * s[:, None]
+            h = _huber(r, w.huber)              # a detector's bad 3D frame must not carry the body
+            s = s * h
+            out.append(Term(r * h[:, None], [(_base(t, rt), _eye(s, len(t))), (_base(t - 1, rt), _eye(-s, len(t)))]))
     t, f = np.nonzero(pb.floor > 0)
     if len(t):
         k = FOOT[f]

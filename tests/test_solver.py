@@ -96,3 +96,26 @@ def test_unseen_joints_are_held_only_in_frames_with_3d():
     n_2d_only_off = sum(t.r.size for t in S.terms(x, dataclasses.replace(
         pb, mask3d=np.zeros_like(pb.mask3d), weights=dataclasses.replace(pb.weights, sigma_hold_m=0.0)), 1))
     assert n_2d_only == n_2d_only_off    # no hold rows without 3D
+
+
+def test_a_planted_foot_carries_the_body_by_the_observed_root_to_foot_vector():
+    """sigma_tie_m: over a locked step the root moves as the 3D keypoints' root-to-foot vector
+    changes (here 4 cm towards the camera); without the tie only the per-frame 3D terms carry it."""
+    import dataclasses
+    x, pb = _problem(W=2, seed=4, rel3d=True)
+    obs = x.copy()
+    obs[1] = x[0]
+    obs[1, sk.ROOT, 2] -= 0.04                           # the root comes 4 cm closer; the foot stays
+    zv = np.zeros((2, 4))
+    zv[1] = 1.0
+    pb = dataclasses.replace(pb, obs3d_m=obs, mask3d=np.ones((2, sk.J), bool), conf2d=np.zeros((2, sk.J)),
+                             emitted=np.array([True, False]), emit_m=x, zv=zv, floor=np.zeros((2, 4)),
+                             penetration=False)
+    x0 = np.stack([x[0], x[0]])
+    moved = {}
+    for tie in (0.01, 0.0):
+        w = dataclasses.replace(pb.weights, sigma_tie_m=tie)
+        xs, _ = S.solve(x0, dataclasses.replace(pb, weights=w), 2, 5, free_from=1)
+        moved[tie] = xs[1, sk.ROOT, 2] - x0[1, sk.ROOT, 2]
+    assert abs(moved[0.01] + 0.04) < 0.002                  # measured 1.4 mm off
+    assert abs(moved[0.0] + 0.04) > 0.004                   # without it 6 mm (the legs carry it weakly)
