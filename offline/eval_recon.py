@@ -534,9 +534,32 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "and without intrinsics")
     p.add_argument("--replay", action="store_true",
                    help="also the replay quality mode (centred contact model, look-ahead)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a ReconNode option for every reconstruction run (repeatable), e.g. sigma_tie_m=0: "
+                        "an A/B is this command with and without it")
     p.add_argument("--real", action="store_true", help="also the real OpenPose sequences (image foot speed)")
     p.add_argument("--videos", action="store_true",
                    help="also the real videos (BlazePose; keypoints cached under data-cache/recon-video)")
+
+
+def _recon_params(items: list[str]) -> dict:
+    """["sigma_tie_m=0", "stage2=false"] -> ReconNode keyword arguments (names checked)."""
+    import ast
+    import dataclasses
+    from planted.nodes.recon import ReconNode
+    from planted.stream.errors import ConfigError
+    names = {f.name for f in dataclasses.fields(ReconNode.Options)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            raise ConfigError(f"eval recon: --param {item!r}: want KEY=VALUE with KEY a recon option")
+        low = value.lower()
+        try:
+            out[key] = {"true": True, "false": False}[low] if low in ("true", "false") else ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def run(args) -> int:
@@ -545,6 +568,7 @@ def run(args) -> int:
     params = {"lag": args.lag}
     if args.window:
         params["window"] = args.window
+    params.update(_recon_params(args.param))
     max_frames = min(args.max_frames, 60) if args.quick else args.max_frames
     max_clips = 2 if args.quick else args.max_clips
     for split in args.splits.split(","):

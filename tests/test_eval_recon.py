@@ -2,6 +2,7 @@
 import re
 
 import numpy as np
+import pytest
 
 from planted.offline import eval_recon as E
 from tests.conftest import need
@@ -59,3 +60,12 @@ def test_noisy_3d_has_the_documented_error_sizes():
     rel = (obs - obs[:, 8:9]) - (gt - gt[:, 8:9])
     assert 0.01 < np.abs(rel).mean() < 0.15               # a few cm
     assert (obs[:, :, 2] > 0).all()
+
+
+def test_param_flags_become_recon_options_and_a_typo_is_rejected():
+    from planted.offline.eval_recon import _recon_params
+    from planted.stream.errors import ConfigError
+    assert _recon_params(["sigma_tie_m=0", "stage2=false", "foot_lock=never"]) == {
+        "sigma_tie_m": 0, "stage2": False, "foot_lock": "never"}
+    with pytest.raises(ConfigError, match="sigma_tye"):
+        _recon_params(["sigma_tye=0"])
