@@ -57,8 +57,12 @@ def main(argv=None) -> int:
     ap.add_argument("--conf", action="store_true", help="confidence as an extra input channel")
     ap.add_argument("--raw", action="store_true", help="train on detections without clean-up")
     ap.add_argument("--seconds", type=float, default=240, help="training wall-clock budget")
+    ap.add_argument("--steps", type=int, default=0,
+                    help="a budget in steps instead of seconds (the same run on a busy machine; 0: --seconds)")
     ap.add_argument("--augment", type=int, default=6,
                     help="extra augmented takes per Bandai train clip (offline/augment.py; 0 = none)")
+    ap.add_argument("--fast", type=int, default=0,
+                    help="extra augmented takes per run/dash train clip, sped up x1-1.4 (offline/augment.fast_set; 0 = none)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--lr", type=float, default=3e-3)
@@ -81,6 +85,10 @@ def main(argv=None) -> int:
         from planted.offline import augment
         clips = [c for c in synth.split_lists(args.quick)["train"] if c.dataset != "reactidle"]
         tr = synth.concat([tr, augment.augmented_set(clips, args.augment)])
+    if args.fast > 0:
+        from planted.offline import augment
+        clips = [c for c in synth.split_lists(args.quick)["train"] if c.dataset != "reactidle"]
+        tr = synth.concat([tr, augment.fast_set(clips, args.fast)])
     tr_starts = tr.windows(T, off)
     # keep windows whose labelled frame shows some of the legs (else the label is unknowable)
     lab = tr_starts + off
@@ -97,10 +105,11 @@ def main(argv=None) -> int:
     next_eval = 30.0
     while True:
         el = time.time() - t_train
-        if el > args.seconds:
+        done = step / args.steps if args.steps else el / args.seconds
+        if done >= 1.0:
             break
         for g in opt.param_groups:
-            g["lr"] = args.lr * 0.5 * (1 + np.cos(np.pi * min(el / args.seconds, 1.0)))
+            g["lr"] = args.lr * 0.5 * (1 + np.cos(np.pi * min(done, 1.0)))
         model.train()
         b = rng.choice(tr_starts, args.batch)
         x, y, _ = synth.batch(tr, b, T, off, args.conf, args.raw)
@@ -109,7 +118,7 @@ def main(argv=None) -> int:
         loss.backward()
         opt.step()
         step += 1
-        if el > next_eval or time.time() - t_train > args.seconds:
+        if el > next_eval or (step >= args.steps if args.steps else time.time() - t_train > args.seconds):
             next_eval += 30.0
             sub = va_starts if len(va_starts) < 60000 else va_starts[::max(1, len(va_starts) // 60000)]
             m, aps = evaluate(model, va, sub, T, off, args.conf, args.raw)

@@ -10,7 +10,16 @@ the contact labels are recomputed from the augmented foot points with the same r
     mirror(b25_m)               world X negated and left/right joints swapped (labels swap sides)
     scale_bones(b25_m, c, rng)  per-take body size and limb proportions, planted feet kept planted
     resample(b25_m, fps, fps2)  another capture rate (linear interpolation in time)
+    speed_up(b25_m, factor)     the same motion performed `factor` times faster (same frame rate)
     augmented_set(clips, n, seed) -> synth.SynthSet    n random augmented takes per clip (cached)
+    fast_set(clips, n, seed) -> synth.SynthSet         n more per run/dash clip, sped up (cached)
+
+Fast motion (`fast_set`): the train split holds 9 dash clips (778 frames, 1 % of the train
+frames) and 123 runs; a dash's stance lasts 2-3 frames at 30 fps and its runner is small
+in the image (the camera stands back to keep the long path in view). The fast set adds
+takes of the run and (4x as many) dash clips only, each also sped up by U(1.0, 1.4) with probability
+0.7 (a run played faster is a faster run: shorter stances, the same stride length), with
+the other augmentations as above; labels are recomputed from the sped-up foot points.
 
 Frame rate, as the live node sees it: a stream at f fps is cleaned at f fps, then the
 contact node reads every `stride = round(f / 30)`-th frame (nodes/contacts.py). The set
@@ -51,6 +60,7 @@ SEGMENTS = sorted({s for _, _, s in TREE})
 SIZE_RANGE = (0.88, 1.12)
 SEGMENT_RANGE = (0.93, 1.07)
 FPS_RANGE = (20.0, 60.0)
+SPEED_RANGE = (1.0, 1.4)
 
 
 def reverse(b25_m: np.ndarray) -> np.ndarray:
@@ -105,6 +115,11 @@ def resample(b25_m: np.ndarray, fps: float, new_fps: float) -> np.ndarray:
     return ((1 - w) * b25_m[i0] + w * b25_m[i0 + 1]).astype(np.float32)
 
 
+def speed_up(b25_m: np.ndarray, factor: float) -> np.ndarray:
+    """(F, 25, 3) -> (F / factor, 25, 3): the motion `factor` times faster at the same frame rate."""
+    return resample(b25_m, 1.0, 1.0 / factor)
+
+
 def relabel(clip: Clip, b25_m: np.ndarray, fps: float) -> ClipData:
     """New ClipData: floor re-estimated and subtracted, labels recomputed (same rule as mocap)."""
     b25, feet, labels, _ = mocap.grounded(b25_m, fps)
@@ -112,7 +127,7 @@ def relabel(clip: Clip, b25_m: np.ndarray, fps: float) -> ClipData:
 
 
 def augment_clip(data: ClipData, rng: np.random.Generator, p_reverse=0.5, p_mirror=0.5, p_scale=0.8,
-                 p_fps=0.7) -> tuple[ClipData, int, dict]:
+                 p_fps=0.7, p_speed=0.0) -> tuple[ClipData, int, dict]:
     """One random augmented version of a clip: (ClipData at the stream rate, stride, what was done)."""
     b25, fps, how = data.body25_m, data.fps, {}
     if rng.random() < p_scale:
@@ -124,6 +139,10 @@ def augment_clip(data: ClipData, rng: np.random.Generator, p_reverse=0.5, p_mirr
     if rng.random() < p_mirror:
         b25 = mirror(b25)
         how["mirror"] = True
+    if p_speed and rng.random() < p_speed:
+        f = float(rng.uniform(*SPEED_RANGE))
+        b25 = speed_up(b25, f)
+        how["speed"] = round(f, 2)
     if rng.random() < p_fps:
         new = float(rng.uniform(*FPS_RANGE))
         b25, fps = resample(b25, fps, new), new
@@ -132,11 +151,26 @@ def augment_clip(data: ClipData, rng: np.random.Generator, p_reverse=0.5, p_mirr
     return relabel(data.clip, b25, fps), stride, how
 
 
-def augmented_set(clips: list[Clip], per_clip: int, seed: int = 21, cache: bool = True, lanes: int = 64) -> synth.SynthSet:
+def fast_set(clips: list[Clip], per_clip: int, seed: int = 31, cache: bool = True,
+             dash_factor: int = 4) -> synth.SynthSet:
+    """per_clip more augmented takes of each run clip among `clips` and dash_factor x per_clip
+    of each dash clip (9 dashes against 123 runs in the train split), sped up with probability
+    0.7 (see the module docstring). Cached in data-cache/synth."""
+    tag = f"|fast{SPEED_RANGE}"
+    runs = [c for c in clips if c.content == "run"]
+    dashes = [c for c in clips if c.content == "dash"]
+    parts = [augmented_set(runs, per_clip, seed, cache, p_speed=0.7, tag_extra=tag)] if runs else []
+    if dashes:
+        parts.append(augmented_set(dashes, per_clip * dash_factor, seed, cache, p_speed=0.7, tag_extra=tag))
+    return synth.concat(parts) if len(parts) > 1 else parts[0]
+
+
+def augmented_set(clips: list[Clip], per_clip: int, seed: int = 21, cache: bool = True, lanes: int = 64,
+                  p_speed: float = 0.0, tag_extra: str = "") -> synth.SynthSet:
     """per_clip augmented takes of each clip (seeded per clip and take), rendered, detected and
     cleaned at the stream rate, then subsampled by the node's stride. Cached in data-cache/synth."""
     noise = synth.NoiseParams()
-    tag = "|".join(sorted(c.key for c in clips)) + f"|aug{per_clip}|{seed}|{noise}|{AUG_VERSION}|{synth.SYNTH_VERSION}|{mocap.CACHE_VERSION}"
+    tag = "|".join(sorted(c.key for c in clips)) + f"|aug{per_clip}|{seed}|{noise}|{AUG_VERSION}|{synth.SYNTH_VERSION}|{mocap.CACHE_VERSION}" + tag_extra
     cp = synth.CACHE / f"aug_{hashlib.sha1(tag.encode()).hexdigest()[:16]}.npz"
     if cache and cp.exists():
         return synth.SynthSet.load(cp)
@@ -146,7 +180,7 @@ def augmented_set(clips: list[Clip], per_clip: int, seed: int = 21, cache: bool 
         for i in range(per_clip):
             h = int(hashlib.sha1(f"{c.key}|aug{i}|{seed}".encode()).hexdigest()[:12], 16)
             rng = np.random.default_rng(h)
-            aug, stride, _ = augment_clip(data, rng)
+            aug, stride, _ = augment_clip(data, rng, p_speed=p_speed)
             if len(aug.body25_m) < 16 * stride:
                 continue
             takes.append(synth.make_take(aug, rng, noise))

@@ -264,6 +264,12 @@ def configure(parser) -> None:
     parser.add_argument("--extra", nargs="*", default=[], metavar="ONNX",
                         help="also score these model files in Table 1 and the novel breakdown")
     parser.add_argument("--write", type=Path, default=None, help="also write the tables to this markdown file")
+    parser.add_argument("--by-type", action="store_true",
+                        help="instead: AP, recall, precision, F1 of ContactNode per motion type on the takes "
+                             "of `planted eval recon --per-type` (offline/contact_types.py)")
+    parser.add_argument("--splits", default="novel,test", help="--by-type: splits")
+    parser.add_argument("--per-type", type=int, default=3, help="--by-type: takes per motion type")
+    parser.add_argument("--max-frames", type=int, default=200, help="--by-type: frames per take at most")
 
 
 def _fmt(name: str, test: np.ndarray, novel: np.ndarray) -> str:
@@ -272,6 +278,9 @@ def _fmt(name: str, test: np.ndarray, novel: np.ndarray) -> str:
 
 
 def run(args) -> int:
+    if getattr(args, "by_type", False):
+        from . import contact_types
+        return contact_types.run(args)
     from . import synth
     t0 = time.time()
     quick = bool(getattr(args, "quick", False))

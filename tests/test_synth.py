@@ -110,6 +110,26 @@ def test_scale_bones_changes_proportions_and_keeps_planted_feet(walk):
 
 
 @needs_data
+@needs_data
+def test_speed_up_shortens_stances_and_keeps_the_path():
+    """A run played 1.3x faster: 1/1.3 of the frames, the same path, shorter stances in the
+    recomputed labels (a dash's 2-3 frames at 30 fps)."""
+    from planted.offline import augment
+    clips = {c.key: c for c in mocap.clip_index()}
+    run = mocap.load_clip(clips["b2_run_active_058"])
+    fast = augment.speed_up(run.body25_m, 1.3)
+    assert abs(len(fast) - (len(run.body25_m) - 1) / 1.3 - 1) < 1.0
+    assert np.allclose(fast[0], run.body25_m[0]) and np.abs(fast[-1] - run.body25_m[-1]).max() < 0.2   # within a source frame
+
+    def stance(lab):
+        x = np.pad(lab.astype(int), ((1, 1), (0, 0)))
+        return np.mean([(np.flatnonzero(np.diff(x[:, j]) == -1) - np.flatnonzero(np.diff(x[:, j]) == 1)).mean()
+                        for j in range(4)])
+    new = augment.relabel(run.clip, fast, run.fps)
+    assert stance(new.contacts) < 0.8 * stance(run.contacts)
+    assert augment.speed_up(run.body25_m, 1.0).shape == run.body25_m.shape
+
+
 def test_augmented_set_reads_at_node_stride(walk):
     from planted.offline import augment
     v = augment.resample(walk.body25_m, walk.fps, 60.0)
