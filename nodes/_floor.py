@@ -95,6 +95,39 @@ def floor_depth_ratios(plane: tuple[np.ndarray, float], uv_px: np.ndarray, obs_c
         return z / np.maximum(obs_cam_m[:, 2], 1e-3)
 
 
+class FootLift:
+    """A vertical offset of the output that puts the feet in contact on the fitted floor.
+
+    A body reconstructed at the wrong depth along the camera's rays has its planted feet
+    above or below the floor by about camera height x depth error (a runner 9 % too near a
+    camera 1.7 m high: 15 cm above it); a floor term pulls only the foot and bends the leg
+    (PA-MPJPE cost, docs/recon.md). Instead the whole emitted body moves along the floor's
+    normal: the pose, its image-free metrics and the foot speeds along the floor do not change.
+    `update(heights_m)` per emitted frame takes the world heights (P,) of its foot points
+    in contact before the offset (none: the offset holds) and moves it towards their median, at
+    `rate` per frame and at most `max_step_m` (the fitted floor passes through the foot points
+    in contact, and the floor terms hold them at 0 too; the mocap's are 0-1 cm above its floor).
+    Measured (docs/recon.md): rate 0.5 and 3 cm against 0.7 and 5 cm, 1.0 and 10 cm: the
+    faster ones hardly lower the foot height further and bob the body more.
+    """
+
+    def __init__(self, rate: float = 0.5, max_step_m: float = 0.03, max_lift_m: float = 1.0):
+        self.rate, self.max_step_m, self.max_lift_m = rate, max_step_m, max_lift_m
+        self.reset()
+
+    def reset(self) -> None:
+        self.value_m = 0.0
+
+    def update(self, heights_m: np.ndarray) -> float:
+        h = np.asarray(heights_m, np.float64)
+        h = h[np.isfinite(h)]
+        if len(h):
+            target = float(np.clip(np.median(h), -self.max_lift_m, self.max_lift_m))
+            step = np.clip(self.rate * (target - self.value_m), -self.max_step_m, self.max_step_m)
+            self.value_m += float(step)
+        return self.value_m
+
+
 class FloorEstimate:
     def __init__(self, camera_height_m: float | None = None, camera_pitch_deg: float | None = None,
                  default_height_m: float = 1.2, buffer: int = 400, refit_frames: int = 10,

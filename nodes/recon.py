@@ -40,7 +40,7 @@ import numpy as np
 
 from planted.kinematics import skeleton as sk
 from planted.nodes import _solver as S
-from planted.nodes._floor import FloorEstimate, floor_depth_ratios, upright
+from planted.nodes._floor import FloorEstimate, FootLift, floor_depth_ratios, upright
 from planted.nodes._recon_init import InitMixin, body_up
 from planted.nodes._recon_input import InputMixin
 from planted.nodes._recon_locks import LockMixin
@@ -100,6 +100,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
     zv_space          -- world (3D zero velocity) | image (the paper's 2D variant)
     w_zv              -- zero-velocity weight (paper 0.5)
     kp3d              -- auto | camera (absolute: depth) | relative (shape only + coarse root) | off
+    foot_lift         -- the emitted body moves along the floor normal so that its feet in
+                         contact rest on the floor (nodes/_floor.FootLift; meta floor.lift_m)
     camera_height_m, camera_pitch_deg -- the floor given as options (else fitted)
     shape_s, refine_s -- bone lengths: estimated over shape_s, refined until refine_s, then held
     body_scale        -- default bone lengths times this (used until 3D keypoints give lengths)
@@ -126,6 +128,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  relock_frames: int = 6, lock_wait: int = 0, lock_speed_m: float = 0.0,
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
+                 foot_lift: bool = True,
                  **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
@@ -158,6 +161,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.reset_gap_ns = int(reset_gap_s * 1e9)
         self.weights = S.Weights(w_zv=float(w_zv), **wparams)
         self.floor = FloorEstimate(camera_height_m, camera_pitch_deg)
+        self.lift = FootLift() if foot_lift else None
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
         self.last_track = -1
@@ -178,6 +182,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.frames_seen = 0
         self.last_t = None
         self.use_floor = False                      # floor terms in the current window problem
+        if getattr(self, "lift", None) is not None:
+            self.lift.reset()
 
     # -- the window problem -----------------------------------------------------------------
     def _problem(self, cam, rel3d) -> S.Problem:
@@ -342,6 +348,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         # Every solver step ends in a retraction with the current lengths, so the window is a
         # pose of the skeleton: the rotations of its IK reproduce it by FK (fk_err_mm).
         joints = self.floor.to_world(self.x[e])
+        if self.lift is not None and self.floor.known and self.foot_lock != "never":
+            joints[:, 1] -= self.lift.update(joints[FOOT_POINT_INDEX[row.contact >= 0.5], 1])
         lrot, root = sk.ik(joints)
         row.emitted, row.emit_cam = True, self.x[e].copy()
         fk_err = float(np.abs(sk.bone_lengths(joints)[sk.BONES] - self.lengths.value[sk.BONES]).max())
@@ -357,6 +365,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         g.meta["joint_names"] = list(BODY_25)
         g.meta["lag_frames"] = int(g.meta.get("lag_frames", 0)) + self.lag
         g.meta["floor"] = self.floor.info()
+        if self.lift is not None:
+            g.meta["floor"]["lift_m"] = round(self.lift.value_m, 4)
         g.meta["recon"] = {
             "stage": stage, "person": row.person, "observed_2d": int((row.conf > 0).sum()),
             "observed_3d": int(row.mask3d.sum()), "intrinsics": intr, "contacts_in": has_contacts,

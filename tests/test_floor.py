@@ -1,7 +1,7 @@
 """Floor plane fit and the world frame (Y up, floor at y = 0)."""
 import numpy as np
 
-from planted.nodes._floor import FloorEstimate, fit_plane, plane_from_pitch
+from planted.nodes._floor import FloorEstimate, FootLift, fit_plane, plane_from_pitch
 
 
 def _floor_points(n, height=1.4, pitch=20.0, seed=0, outliers=0):
@@ -78,3 +78,17 @@ def test_world_frame_turns_about_a_planted_foot_without_jumps():
     assert np.linalg.norm(fl.to_world(foot)[[0, 2]] - before[[0, 2]]) < 1e-9
     assert fl.info()["world_lag_deg"] < 0.1                # the world frame caught up
     assert np.abs(fl.to_world(p)[:, 1]).max() < 0.05       # floor at y = 0
+
+
+def test_foot_lift_follows_the_feet_in_contact_and_holds_without_them():
+    """Feet in contact 22 cm above the fitted floor: the offset moves there in bounded steps
+    (max_step_m), then holds through frames without contact; a reset starts from 0."""
+    lift = FootLift(rate=1.0, max_step_m=0.05)
+    steps = [lift.update(np.array([0.22, 0.21, 0.23])) for _ in range(6)]
+    assert np.allclose(steps[:4], [0.05, 0.10, 0.15, 0.20])
+    assert abs(steps[-1] - 0.22) < 1e-9
+    assert lift.update(np.array([])) == steps[-1] and lift.update(np.array([np.nan])) == steps[-1]
+    slow = FootLift(rate=0.5, max_step_m=1.0)
+    assert abs(slow.update(np.array([0.4])) - 0.2) < 1e-9
+    lift.reset()
+    assert lift.value_m == 0.0

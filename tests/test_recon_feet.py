@@ -36,7 +36,8 @@ def run_scores():
     obs, clean = _take("run", 90)
     h, pitch = E.true_camera(obs.take.cam)
     go = lambda **kw: _score(obs, E.run_recon(obs, clean[0], clean[1], obs.contacts, **kw))   # noqa: E731
-    return {"estimated": go(), "given": go(camera_height_m=h, camera_pitch_deg=pitch), "no-intrinsics": go(intrinsics=False)}
+    return {"estimated": go(), "given": go(camera_height_m=h, camera_pitch_deg=pitch), "no-intrinsics": go(intrinsics=False),
+            "no-lift": go(foot_lift=False)}
 
 
 def test_upright_removes_a_runners_lean():
@@ -71,12 +72,16 @@ def test_floor_depth_ratio_recovers_a_depth_error():
 
 def test_floor_under_a_run(run_scores):
     """A real run, true contacts: the floor is found within a few degrees and the feet in
-    contact sit near it (before this round the run's first-frame lean gave pitch errors of
-    5-10 degrees and feet half a metre above the floor)."""
-    s = run_scores["estimated"]
+    contact sit on it within 5 cm (median). Without the foot lift (the body's depth along the
+    camera's rays wanders by several per cent on a run, so its planted feet float by camera
+    height x that error) they were 9-17 cm above it on this take; the lift moves only the
+    emitted body along the floor normal, so the pose and the foot speed along the floor are
+    the same with and without it."""
+    s, off = run_scores["estimated"], run_scores["no-lift"]
     assert s["pitch"] < 5.0, s
-    assert s["foot_h"] < 0.15, s
+    assert s["foot_h"] < 0.05 and s["foot_h"] < 0.7 * off["foot_h"], (s, off)
     assert s["skate"] < 0.006, s
+    assert abs(s["pa"] - off["pa"]) < 1e-6 and abs(s["skate"] - off["skate"]) < 1e-6, (s, off)
 
 
 def test_a_given_floor_helps(run_scores):
