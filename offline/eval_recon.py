@@ -151,9 +151,12 @@ def run_cleanup(obs: Obs):
     return np.array(k2), np.array(k3), float(np.mean(ts))
 
 
+CONTACT_MODELS: dict = {}     # variant -> ONNX file (`--contact-model`); default models/contact_<variant>.onnx
+
+
 def run_contacts(obs: Obs, kp2d, kp3d, variant: str = "causal"):
     from planted.nodes.contacts import ContactNode
-    node = ContactNode(variant=variant)
+    node = ContactNode(variant=variant, model=CONTACT_MODELS.get(variant))
     node.setup()
     out = []
     for f in _frames(obs, kp2d, kp3d):
@@ -534,6 +537,10 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "and without intrinsics")
     p.add_argument("--replay", action="store_true",
                    help="also the replay quality mode (centred contact model, look-ahead)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a ReconNode option for every reconstruction method (the A/B of one option), e.g. foot_lift=false")
+    p.add_argument("--contact-model", action="append", default=[], metavar="VARIANT=FILE",
+                   help="another ONNX contact model, e.g. causal=data-cache/models/x.onnx")
     p.add_argument("--real", action="store_true", help="also the real OpenPose sequences (image foot speed)")
     p.add_argument("--videos", action="store_true",
                    help="also the real videos (BlazePose; keypoints cached under data-cache/recon-video)")
@@ -545,6 +552,19 @@ def run(args) -> int:
     params = {"lag": args.lag}
     if args.window:
         params["window"] = args.window
+    from planted.stream.errors import ConfigError
+    for kv in getattr(args, "param", None) or []:
+        key, sep, value = kv.partition("=")
+        if not sep:
+            raise ConfigError(f"eval recon: --param {kv!r}: give KEY=VALUE")
+        low = value.lower()
+        params[key.strip()] = (True if low == "true" else False if low == "false" else
+                               float(value) if value.replace(".", "", 1).lstrip("-").isdigit() else value)
+    for kv in getattr(args, "contact_model", None) or []:
+        variant, sep, path = kv.partition("=")
+        if variant not in ("causal", "centred") or not sep:
+            raise ConfigError(f"eval recon: --contact-model {kv!r}: give causal=FILE or centred=FILE")
+        CONTACT_MODELS[variant] = path
     max_frames = min(args.max_frames, 60) if args.quick else args.max_frames
     max_clips = 2 if args.quick else args.max_clips
     for split in args.splits.split(","):

@@ -222,3 +222,21 @@ def test_stride_at_60_fps_spans_the_training_time(take, variant, path):
     p = open_session(path).run(None, {"keypoints": window_features(np.stack(rows))[None]})[0][0]
     assert np.allclose(out[30]["contacts"], p, atol=1e-5)
     assert [g.meta["contacts_warmup"] for g in out[:14]] == [True] * (12 - lag) + [False] * (2 + lag)
+
+
+@needs_data
+def test_dash_contacts_recall_on_a_short_clip():
+    """The shipped causal model on the test split's dash (one virtual camera, the evaluation's
+    detector noise and clean-up, 99 frames at 30 fps; 2-3-frame stances, the runner 5-10 m
+    away): most of the stance frames are found (recall 0.82, precision 0.77, AP 0.85 when
+    written; every type: `planted eval contacts --by-type`, docs/contacts.md)."""
+    from planted.offline import contact_types, synth
+    from planted.offline import eval_recon as E
+    from planted.stream.layout import FOOT_POINT_INDEX
+    clip = next(c for c in synth.split_lists()["test"] if c.content == "dash")
+    obs = E.make_obs(clip, 0, 150)
+    clean = E.run_cleanup(obs)[:2]
+    states, p = contact_types.take_contacts(obs, clean, None, "causal")
+    s = contact_types.scores(obs.contacts, states, p, obs.take.visible[:, FOOT_POINT_INDEX])
+    assert s["frames"] > 50, s
+    assert s["recall"] > 0.7 and s["precision"] > 0.6 and s["ap"] > 0.75, s
