@@ -128,7 +128,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  relock_frames: int = 6, lock_wait: int = 0, lock_speed_m: float = 0.0,
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
-                 foot_lift: bool = True,
+                 foot_lift: bool = True, lock_onset: bool = True,
                  **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
@@ -162,6 +162,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.weights = S.Weights(w_zv=float(w_zv), **wparams)
         self.floor = FloorEstimate(camera_height_m, camera_pitch_deg)
         self.lift = FootLift() if foot_lift else None
+        self.lock_onset = bool(lock_onset)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
         self.last_track = -1
@@ -192,6 +193,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         lock = np.array([r.lock for r in rows])
         zv = np.zeros((W, 4))
         zv[1:] = np.minimum(lock[1:], lock[:-1])
+        if self.lock_onset:                         # a lock's first frame is held to the frame before
+            zv[1:] = np.where((lock[:-1] == 0) & (lock[1:] > 0), lock[1:], zv[1:])
         trusted = self.floor.source in ("options", "depth") or self.floor_terms == "on"
         use_floor = (self.floor.known and self.foot_lock != "never" and self.floor_terms != "off"
                      and (trusted or self.foot_lock == "ground"))
