@@ -151,9 +151,12 @@ def run_cleanup(obs: Obs):
     return np.array(k2), np.array(k3), float(np.mean(ts))
 
 
+CONTACT_MODELS: dict = {}     # variant -> ONNX file (`--contact-model`); default models/contact_<variant>.onnx
+
+
 def run_contacts(obs: Obs, kp2d, kp3d, variant: str = "causal"):
     from planted.nodes.contacts import ContactNode
-    node = ContactNode(variant=variant)
+    node = ContactNode(variant=variant, model=CONTACT_MODELS.get(variant))
     node.setup()
     out = []
     for f in _frames(obs, kp2d, kp3d):
@@ -537,6 +540,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="a ReconNode option for every reconstruction run (repeatable), e.g. sigma_tie_m=0: "
                         "an A/B is this command with and without it")
+    p.add_argument("--contact-model", action="append", default=[], metavar="VARIANT=FILE",
+                   help="another ONNX contact model, e.g. causal=data-cache/models/x.onnx")
     p.add_argument("--real", action="store_true", help="also the real OpenPose sequences (image foot speed)")
     p.add_argument("--videos", action="store_true",
                    help="also the real videos (BlazePose; keypoints cached under data-cache/recon-video)")
@@ -569,6 +574,12 @@ def run(args) -> int:
     if args.window:
         params["window"] = args.window
     params.update(_recon_params(args.param))
+    from planted.stream.errors import ConfigError
+    for kv in getattr(args, "contact_model", None) or []:
+        variant, sep, path = kv.partition("=")
+        if variant not in ("causal", "centred") or not sep:
+            raise ConfigError(f"eval recon: --contact-model {kv!r}: give causal=FILE or centred=FILE")
+        CONTACT_MODELS[variant] = path
     max_frames = min(args.max_frames, 60) if args.quick else args.max_frames
     max_clips = 2 if args.quick else args.max_clips
     for split in args.splits.split(","):
