@@ -1,22 +1,34 @@
-"""The body model: a kinematic tree over all 25 BODY_25 joints (no SMPL: its licence forbids
-redistribution here).
+"""The body model: a kinematic tree over the 25 BODY_25 joints and two torso joints the
+detectors do not see, Spine and Chest (no SMPL: its licence forbids redistribution here).
 
-Joints are the BODY_25 names of `planted.stream.layout.BODY_25`, in that index order; the root is
-MidHip. The four foot points (LBigToe, LHeel, RBigToe, RHeel) are ordinary joints.
+Joints: the BODY_25 names of `planted.stream.layout.BODY_25`, in that index order (0..24),
+then Spine (25) and Chest (26): `NAMES`, `J` = 27; `BODY25` indexes the observed ones.
+The root is MidHip. The four foot points (LBigToe, LHeel, RBigToe, RHeel) are ordinary joints.
 
 Tree (child <- parent):
-    MidHip  <- root            Neck <- MidHip          Nose <- Neck
-    REye, LEye <- Nose         REar <- REye            LEar <- LEye
-    RShoulder, LShoulder <- Neck;  RElbow <- RShoulder <- ...;  RWrist <- RElbow (same on the left)
-    RHip, LHip <- MidHip;      RKnee <- RHip;  RAnkle <- RKnee   (same on the left)
+    MidHip <- root         Spine <- MidHip         Chest <- Spine         Neck <- Chest
+    Nose <- Neck           REye, LEye <- Nose      REar <- REye           LEar <- LEye
+    RShoulder, LShoulder <- Chest;  RElbow <- RShoulder <- ...;  RWrist <- RElbow (same left)
+    RHip, LHip <- MidHip;  RKnee <- RHip;  RAnkle <- RKnee   (same on the left)
     RHeel <- RAnkle;  RBigToe <- RHeel;  RSmallToe <- RBigToe   (same on the left)
 The foot is a chain ankle -> heel -> big toe -> small toe, so every foot point is reproduced
 exactly by FK (no rigid-foot assumption). Three joints have several children (branches):
-MidHip {Neck, RHip, LHip}, Neck {Nose, RShoulder, LShoulder}, Nose {REye, LEye}.
+MidHip {Spine, RHip, LHip} (the pelvis: hips rigid to it), Chest {Neck, RShoulder, LShoulder}
+(the thorax: shoulders and the neck's base rigid to it), Nose {REye, LEye} (the head). The
+torso bends and twists at Spine and Chest; the head turns at Neck and Nose.
 
 Rest pose: a T-pose, Y up, facing +Z, the character's left = +X (the mocap convention).
-The offset of joint j from its parent, in the parent's frame, is REST_DIRS[j] * lengths_m[j]:
-spine and neck up, arms along -X (right) / +X (left), legs down, heels down-back, toes +Z.
+The offset of joint j from its parent, in the parent's frame, is `rest_offsets(lengths_m)[j]`:
+REST_DIRS[j] * lengths_m[j] (spine and neck up, arms along -X (right) / +X (left), legs down,
+heels down-back, toes +Z), except the shoulders, which sit level with the Neck beside it:
+(-+w, h, 0) from the Chest, h = the Chest-Neck length, w = sqrt(L^2 - h^2) (`shoulder_dirs`).
+
+Torso proportions (`TORSO_FRACTIONS`): heights over stature H from Drillis & Contini (1966),
+as drawn in Winter, Biomechanics and Motor Control of Human Movement (4th ed., Fig. 4.1):
+hip joint 0.530 H, chest 0.720 H, shoulder 0.818 H; Spine (the waist, a landmark that figure
+lacks) midway between hip and chest, 0.625 H. MidHip -> Spine -> Chest -> Neck is then
+0.095 / 0.095 / 0.098 H: fractions 0.33 / 0.33 / 0.34 of the MidHip-Neck distance, which the
+3D keypoints measure (`lengths_from_observed`).
 
 Rotations: `lrot[j]` is the local rotation of joint j (unit quaternion w, x, y, z, models/quat
 conventions), the BVH meaning: it rotates the offsets of j's children. World rotation
@@ -25,39 +37,50 @@ G[root] = root rotation, p[root] = root position. Leaves have identity rotations
 `root` (7,) = position (3, metres) + world rotation (4) of MidHip, as in the frame schema.
 
 Inverse (`ik`): a single-child joint takes the shortest rotation (from its parent's frame)
-that points its rest offset at the child (twist about the bone = none). A branch takes the
-rotation that best fits all its children at once (weighted Kabsch: no child is favoured, so
-the fit is mirror-symmetric; left and right get the same error). So FK(ik(p)) == p (to float
-precision) whenever bone lengths match and each branch's children sit where the rest pose
-puts them relative to each other; lateral spine/neck bending (not representable by a branch
-without a spine joint) is the one thing spread over the branch's fit. `branch_pairs` gives
-the sibling distances the optimiser holds so that its output stays representable.
+that points its rest offset at the child (twist about the bone = none: Spine has no twist,
+the torso's twist is all at Chest). A branch takes the rotation that best fits all its
+children at once (weighted Kabsch: no child is favoured, so the fit is mirror-symmetric;
+left and right get the same error). So FK(ik(p)) == p (to float precision) whenever bone
+lengths match and each branch's children sit where the rest pose puts them relative to each
+other; `branch_pairs` gives the sibling distances the optimiser holds so that its output
+stays representable.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from planted.stream.layout import BODY_25, INDEX
+from planted.stream.layout import BODY_25, K25
 from . import quat
 
-J = len(BODY_25)
-NAMES = BODY_25
+NAMES = tuple(BODY_25) + ("Spine", "Chest")
+J = len(NAMES)
+INDEX = {n: i for i, n in enumerate(NAMES)}
+BODY25 = np.arange(K25)                       # the observed joints (BODY_25 order) in NAMES
+SPINE, CHEST = INDEX["Spine"], INDEX["Chest"]
+TORSO = np.array([SPINE, CHEST])              # joints no detector sees: the fit places them
 ROOT = INDEX["MidHip"]
+# MidHip -> Spine -> Chest -> Neck as fractions of the MidHip-Neck distance (module docstring).
+TORSO_FRACTIONS = np.array([0.33, 0.33, 0.34])
 
 _PARENT_OF = {
-    "MidHip": None, "Neck": "MidHip", "Nose": "Neck", "REye": "Nose", "LEye": "Nose",
-    "REar": "REye", "LEar": "LEye",
-    "RShoulder": "Neck", "RElbow": "RShoulder", "RWrist": "RElbow",
-    "LShoulder": "Neck", "LElbow": "LShoulder", "LWrist": "LElbow",
+    "MidHip": None, "Spine": "MidHip", "Chest": "Spine", "Neck": "Chest", "Nose": "Neck",
+    "REye": "Nose", "LEye": "Nose", "REar": "REye", "LEar": "LEye",
+    "RShoulder": "Chest", "RElbow": "RShoulder", "RWrist": "RElbow",
+    "LShoulder": "Chest", "LElbow": "LShoulder", "LWrist": "LElbow",
     "RHip": "MidHip", "RKnee": "RHip", "RAnkle": "RKnee",
     "LHip": "MidHip", "LKnee": "LHip", "LAnkle": "LKnee",
     "RHeel": "RAnkle", "RBigToe": "RHeel", "RSmallToe": "RBigToe",
     "LHeel": "LAnkle", "LBigToe": "LHeel", "LSmallToe": "LBigToe",
 }
 PARENTS = np.array([-1 if _PARENT_OF[n] is None else INDEX[_PARENT_OF[n]] for n in NAMES])
+# What the 3D keypoints can measure (BODY_25 pairs): the trunk MidHip-Neck, the shoulder
+# width Neck-Shoulder; every other bone as in PARENTS; the torso joints nothing (-1).
+OBS_PARENTS = PARENTS.copy()
+OBS_PARENTS[[INDEX["Neck"], INDEX["RShoulder"], INDEX["LShoulder"]]] = [ROOT, INDEX["Neck"], INDEX["Neck"]]
+OBS_PARENTS[TORSO] = -1
 
 _DIR = {
-    "MidHip": (0, 0, 0), "Neck": (0, 1, 0), "Nose": (0, 2, 1),
+    "MidHip": (0, 0, 0), "Spine": (0, 1, 0), "Chest": (0, 1, 0), "Neck": (0, 1, 0), "Nose": (0, 2, 1),
     "REye": (-1, 1, -0.6), "LEye": (1, 1, -0.6), "REar": (-1, 0, -1.5), "LEar": (1, 0, -1.5),
     "RShoulder": (-1, 0, 0), "RElbow": (-1, 0, 0), "RWrist": (-1, 0, 0),
     "LShoulder": (1, 0, 0), "LElbow": (1, 0, 0), "LWrist": (1, 0, 0),
@@ -69,15 +92,22 @@ _DIR = {
 REST_DIRS = np.array([_DIR[n] for n in NAMES], np.float64)
 _n = np.linalg.norm(REST_DIRS, axis=1, keepdims=True)
 REST_DIRS = np.where(_n > 0, REST_DIRS / np.where(_n > 0, _n, 1), 0.0)
+SHOULDERS = np.array([INDEX["RShoulder"], INDEX["LShoulder"]])
+_SHOULDER_SIDE = np.array([-1.0, 1.0])
 
 # Typical adult (about 1.7 m), metres: the start value before a person's lengths are known.
+# Trunk MidHip-Neck 0.49 m (0.288 H) split by TORSO_FRACTIONS; the shoulders 0.18 m beside
+# the Neck: sqrt(0.18^2 + 0.167^2) from the Chest.
+_TRUNK_M, _HALF_SHOULDERS_M = 0.49, 0.18
 _LEN = {
-    "MidHip": 0.0, "Neck": 0.50, "Nose": 0.22, "REye": 0.04, "LEye": 0.04, "REar": 0.08,
-    "LEar": 0.08, "RShoulder": 0.18, "LShoulder": 0.18, "RElbow": 0.28, "LElbow": 0.28,
+    "MidHip": 0.0, "Nose": 0.22, "REye": 0.04, "LEye": 0.04, "REar": 0.08,
+    "LEar": 0.08, "RElbow": 0.28, "LElbow": 0.28,
     "RWrist": 0.26, "LWrist": 0.26, "RHip": 0.10, "LHip": 0.10, "RKnee": 0.42, "LKnee": 0.42,
     "RAnkle": 0.41, "LAnkle": 0.41, "RHeel": 0.08, "LHeel": 0.08, "RBigToe": 0.22,
     "LBigToe": 0.22, "RSmallToe": 0.05, "LSmallToe": 0.05,
 }
+_LEN.update(zip(("Spine", "Chest", "Neck"), _TRUNK_M * TORSO_FRACTIONS))
+_LEN["RShoulder"] = _LEN["LShoulder"] = float(np.hypot(_HALF_SHOULDERS_M, _LEN["Neck"]))
 DEFAULT_LENGTHS_M = np.array([_LEN[n] for n in NAMES], np.float64)
 
 CHILDREN = [tuple(int(c) for c in np.flatnonzero(PARENTS == j)) for j in range(J)]
@@ -97,14 +127,30 @@ for _j in ORDER[::-1]:
     if PARENTS[_j] >= 0:
         _SUBTREE[PARENTS[_j]] += _SUBTREE[_j]
 
-__all__ = ["J", "NAMES", "PARENTS", "ROOT", "REST_DIRS", "DEFAULT_LENGTHS_M", "CHILDREN",
-           "ORDER", "BONES", "BRANCHES", "rest_offsets", "rest_pose", "bone_lengths", "fk",
-           "ik", "retract", "branch_pairs"]
+__all__ = ["J", "NAMES", "INDEX", "BODY25", "SPINE", "CHEST", "TORSO", "TORSO_FRACTIONS", "PARENTS",
+           "OBS_PARENTS", "ROOT", "REST_DIRS", "DEFAULT_LENGTHS_M", "CHILDREN", "ORDER", "BONES", "BRANCHES",
+           "rest_dirs", "rest_offsets", "rest_pose", "bone_lengths", "observed_lengths",
+           "lengths_from_observed", "complete_torso", "fk", "ik", "retract", "branch_pairs"]
+
+
+def rest_dirs(lengths_m: np.ndarray) -> np.ndarray:
+    """lengths_m: (..., J) -> (..., J, 3) unit rest directions: REST_DIRS, except the shoulders
+    (from the Chest), which sit level with the Neck: height h = the Chest-Neck length, at most
+    60 degrees up (a shoulder shorter than the neck segment, only in random tests)."""
+    L = np.asarray(lengths_m, np.float64)
+    ls = L[..., SHOULDERS]                                               # (..., 2)
+    h = np.minimum(L[..., INDEX["Neck"], None], ls * np.sin(np.pi / 3))
+    w = np.sqrt(np.maximum(ls * ls - h * h, 0.0))
+    d = np.stack([_SHOULDER_SIDE * w, h, np.zeros_like(h)], axis=-1) / np.maximum(ls, 1e-12)[..., None]
+    out = np.broadcast_to(REST_DIRS, L.shape[:-1] + (J, 3)).copy()
+    out[..., SHOULDERS, :] = d
+    return out
 
 
 def rest_offsets(lengths_m: np.ndarray) -> np.ndarray:
     """lengths_m: (..., J) bone length to the parent (root entry ignored) -> (..., J, 3)."""
-    return REST_DIRS * np.asarray(lengths_m, np.float64)[..., None]
+    L = np.asarray(lengths_m, np.float64)
+    return rest_dirs(L) * L[..., None]
 
 
 def rest_pose(lengths_m: np.ndarray = DEFAULT_LENGTHS_M) -> np.ndarray:
@@ -117,6 +163,45 @@ def bone_lengths(pos_m: np.ndarray) -> np.ndarray:
     pos_m = np.asarray(pos_m, np.float64)
     par = np.where(PARENTS < 0, np.arange(J), PARENTS)
     return np.linalg.norm(pos_m - pos_m[..., par, :], axis=-1)
+
+
+def observed_lengths(lengths_m: np.ndarray) -> np.ndarray:
+    """Bone lengths (..., J) -> (..., J) what 3D keypoints of the rest pose measure between
+    each joint and its OBS_PARENTS entry (Neck: the MidHip-Neck trunk; the shoulders: the
+    Neck-Shoulder width; the torso joints and the root 0)."""
+    L = np.asarray(lengths_m, np.float64)
+    d = L.copy()
+    neck = INDEX["Neck"]
+    d[..., neck] = L[..., SPINE] + L[..., CHEST] + L[..., neck]
+    off = rest_offsets(L)
+    d[..., SHOULDERS] = np.linalg.norm(off[..., SHOULDERS, :] - off[..., neck:neck + 1, :], axis=-1)
+    d[..., TORSO] = 0.0
+    return d
+
+
+def lengths_from_observed(d_m: np.ndarray) -> np.ndarray:
+    """Inverse of observed_lengths: measured (..., J) (the trunk in the Neck entry, the
+    shoulder width in the shoulders'; torso entries ignored) -> bone lengths (..., J). The
+    trunk is split by TORSO_FRACTIONS; a shoulder sits beside the Neck, level with it."""
+    d = np.asarray(d_m, np.float64)
+    L = d.copy()
+    neck = INDEX["Neck"]
+    L[..., [SPINE, CHEST, neck]] = d[..., neck, None] * TORSO_FRACTIONS
+    L[..., SHOULDERS] = np.hypot(d[..., SHOULDERS], L[..., neck, None])
+    return L
+
+
+def complete_torso(pos_m: np.ndarray) -> np.ndarray:
+    """(..., 25, 3) BODY_25 positions (or (..., J, 3), torso rows ignored) -> (..., J, 3)
+    with Spine and Chest on the straight MidHip-Neck line at TORSO_FRACTIONS: a pose without
+    torso joints (an older recording, a first guess) as the rigid-trunk model had it."""
+    p = np.asarray(pos_m, np.float64)
+    out = np.zeros(p.shape[:-2] + (J, 3))
+    out[..., :K25, :] = p[..., :K25, :]
+    a, b = p[..., ROOT, :], p[..., INDEX["Neck"], :]
+    f = np.cumsum(TORSO_FRACTIONS)[:2]
+    out[..., TORSO, :] = a[..., None, :] + f[:, None] * (b - a)[..., None, :]
+    return out
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -194,17 +279,17 @@ def _fk_m(lm: np.ndarray, root_pos_m, lengths_m, return_global=False):
     return (p, quat.from_matrix(g)) if return_global else p
 
 
-def _branch_world(pos_m: np.ndarray, j: int) -> np.ndarray:
+def _branch_world(pos_m: np.ndarray, j: int, dirs: np.ndarray) -> np.ndarray:
     """World rotation (..., 3, 3) of branch joint j: the rotation that best carries the rest
     offsets of all its children onto where pos_m has them (weighted Kabsch, SVD). No child is
     favoured: an exact 'primary' child put the whole fitting error on the others, and with
     MidHip -> LHip and Neck -> LShoulder primary that was the right side (1.4x the left's
-    error). A child's weight is the joints it carries (itself and its subtree): a hip moves
+    error). dirs (..., J, 3): rest_dirs of the lengths. A child's weight is the joints it carries (itself and its subtree): a hip moves
     a whole leg."""
     kids = list(CHILDREN[j])
     b = pos_m[..., kids, :] - pos_m[..., j:j + 1, :]                  # (..., C, 3)
     n = np.sqrt(np.sum(b * b, -1, keepdims=True))
-    a = REST_DIRS[kids] * n                                            # rest offsets, same lengths
+    a = dirs[..., kids, :] * n                                         # rest offsets, same lengths
     H = np.einsum("...ci,...ck->...ik", a * _SUBTREE[kids, None], b)
     u, _, vt = np.linalg.svd(H)
     R = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
@@ -216,11 +301,12 @@ def _branch_world(pos_m: np.ndarray, j: int) -> np.ndarray:
     return R
 
 
-def ik(pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ik(pos_m: np.ndarray, lengths_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Local rotations from joint positions (see module docstring for the rules).
 
     pos_m -- (..., J, 3) joint positions. Returns lrot (..., J, 4) and root (..., 7).
-    Use with lengths_m = bone_lengths(pos_m) (or the person's lengths) in `fk`.
+    lengths_m -- the lengths `fk` will use (default bone_lengths(pos_m)): they set the
+    shoulders' rest directions (rest_dirs), so fk(*ik(p, L), L) == retract(p, L).
     Joints of one tree depth are done together (a few dozen numpy calls in all).
     """
     pos_m = np.asarray(pos_m, np.float64)
@@ -228,9 +314,10 @@ def ik(pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     lead = pos_m.shape[:-2]
     lm = np.broadcast_to(np.eye(3), lead + (J, 3, 3)).copy()
     g = np.broadcast_to(np.eye(3), lead + (J, 3, 3)).copy()
+    dirs = rest_dirs(bone_lengths(pos_m) if lengths_m is None else lengths_m)
     for js, kids, brs in _IK_LEVELS:
         for b in brs:
-            gj = _branch_world(pos_m, b)
+            gj = _branch_world(pos_m, b, dirs)
             gp = g[..., PARENTS[b], :, :] if PARENTS[b] >= 0 else np.eye(3)
             lm[..., b, :, :] = np.swapaxes(gp, -1, -2) @ gj
             g[..., b, :, :] = gj
@@ -283,12 +370,13 @@ def retract(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndar
     L = np.asarray(lengths_m, np.float64)
     q = np.empty_like(x)
     q[..., ROOT, :] = x[..., ROOT, :]
+    dirs = rest_dirs(L)
     for lv in range(1, _DEPTH.max() + 1):
         for b in _BRANCH_BY_DEPTH:                  # branch children at this depth
             if _DEPTH[b] == lv - 1:
-                R = _branch_world(x, b)
+                R = _branch_world(x, b, dirs)
                 kids = list(CHILDREN[b])
-                off = REST_DIRS[kids] * L[..., kids, None]
+                off = dirs[..., kids, :] * L[..., kids, None]
                 q[..., kids, :] = q[..., b:b + 1, :] + np.einsum("...ik,...ck->...ci", R, off)
         js = _CHAIN_LEVELS[lv - 1]
         if len(js):

@@ -42,7 +42,7 @@ class InitMixin:
             pose = self._rest_cam(uv, conf)
             if m3.sum() >= MIN_JOINTS:                     # the 3D shape where observed
                 ref = obs3[sk.ROOT] if m3[sk.ROOT] else obs3[m3].mean(0) - pose[m3].mean(0)
-                pose = np.where(m3[:, None], obs3 - ref, pose)
+                pose = sk.complete_torso(np.where(m3[:, None], obs3 - ref, pose))
             if m3.sum() >= MIN_JOINTS and (not rel3d or cam is None or conf.sum() == 0):
                 ref = obs3[sk.ROOT] if m3[sk.ROOT] else obs3[m3].mean(0) - pose[m3].mean(0)
                 return self._project(pose[None] + ref)[0]
@@ -65,12 +65,12 @@ class InitMixin:
         """Depth of the body from the pixel length of the torso and legs vs the bone lengths."""
         if cam is None:
             return None
-        L = self.lengths.value
+        L = sk.observed_lengths(self.lengths.value)     # BODY_25 distances (the trunk, ...)
         ok = conf > 0
         px, m = [], []
-        for j in sk.BONES:
-            p = sk.PARENTS[j]
-            if ok[j] and ok[p] and L[j] > 0.2:
+        for j in sk.BODY25:
+            p = sk.OBS_PARENTS[j]
+            if p >= 0 and ok[j] and ok[p] and L[j] > 0.2:
                 px.append(np.linalg.norm(uv[j] - uv[p]))
                 m.append(L[j])
         if len(px) < 3:

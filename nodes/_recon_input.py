@@ -1,9 +1,11 @@
-"""ReconNode's input side: reading a frame's arrays (checked, mapped to BODY_25), the lock
+"""ReconNode's input side: reading a frame's arrays (checked, mapped to BODY_25, with rows
+for the skeleton's torso joints that nothing observes), the lock
 target from contact states / probabilities, and the camera (given, or assumed once per stream)."""
 from __future__ import annotations
 
 import numpy as np
 
+from planted.kinematics import skeleton as sk
 from planted.nodes._recon_init import MIN_JOINTS
 from planted.stream.layout import FOOT_POINT_INDEX, K25, to_body25
 from planted.stream.messages import Camera, Frame
@@ -72,6 +74,9 @@ class InputMixin:
         elif self.foot_lock in ("never", "ground"):
             contact = np.zeros(4)
         person = int((conf > 0).sum()) >= MIN_JOINTS or int(m3.sum()) >= MIN_JOINTS
+        # Rows for the skeleton's joints: the torso joints (after the BODY_25 ones) are never observed.
+        uv, conf, obs3, m3 = (np.concatenate([a, np.zeros((sk.J - K25,) + a.shape[1:], a.dtype)])
+                              for a in (uv, conf, obs3, m3))
         return uv, conf, obs3, m3, contact, evidence, person, cs is not None or cp is not None
 
     def _calib_for(self, f: Frame):

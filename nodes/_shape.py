@@ -3,7 +3,10 @@
 From the 3D keypoints of the first `shape_s` seconds: per-bone length with the keypoint
 noise's inflation taken out (`Lengths._debiased`), left and right averaged (a body is
 symmetric; it halves the noise); bones never observed get their default
-length times the median ratio of the observed ones. Then refined by 2 % per frame towards the
+length times the median ratio of the observed ones. What is measured are BODY_25 distances
+(kinematics/skeleton.OBS_PARENTS: the trunk MidHip-Neck, the shoulder width Neck-Shoulder);
+the torso's unobserved segments MidHip-Spine-Chest-Neck split the measured trunk by the
+stature proportions of skeleton.TORSO_FRACTIONS (skeleton.lengths_from_observed). Then refined by 2 % per frame towards the
 running median of the last 300 frames (10 % every 5th frame) until `refine_s`, then held. Without 3D keypoints the
 defaults (a 1.7 m adult, kinematics/skeleton.DEFAULT_LENGTHS_M) times `scale` are used.
 """
@@ -14,14 +17,20 @@ import warnings
 import numpy as np
 
 from planted.kinematics import skeleton as sk
-from planted.stream.layout import BODY_25, INDEX
 
-_MIRROR = np.array([INDEX.get(("R" + n[1:]) if n[0] == "L" else ("L" + n[1:]) if n[0] == "R" else n, i)
-                    for i, n in enumerate(BODY_25)])
+_MIRROR = np.array([sk.INDEX.get(("R" + n[1:]) if n[0] == "L" else ("L" + n[1:]) if n[0] == "R" else n, i)
+                    for i, n in enumerate(sk.NAMES)])
+_OBS_PARENT = np.where(sk.OBS_PARENTS < 0, np.arange(sk.J), sk.OBS_PARENTS)
+
+
+def observed_distances(pos_m: np.ndarray) -> np.ndarray:
+    """(..., J, 3) -> (..., J) distance of each joint to its OBS_PARENTS entry (0: none)."""
+    return np.linalg.norm(pos_m - pos_m[..., _OBS_PARENT, :], axis=-1)
 
 
 class Lengths:
-    """Per-person bone lengths (J,): median of observed 3D bone lengths, then slow refinement."""
+    """Per-person bone lengths (J,) from the 3D keypoints' BODY_25 distances, then slow
+    refinement."""
 
     def __init__(self, shape_s: float, refine_s: float, scale: float = 1.0):
         self.shape_ns, self.refine_ns = int(shape_s * 1e9), int(refine_s * 1e9)
@@ -41,9 +50,10 @@ class Lengths:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 med = self._debiased(samples)
                 both = np.nanmean(np.stack([med, med[_MIRROR]]), axis=0)   # left/right symmetric
-        known = np.isfinite(both) & (sk.PARENTS >= 0)
-        ratio = np.median(both[known] / self.default[known]) if known.any() else 1.0
-        return np.where(known, both, self.default * ratio)
+        default = sk.observed_lengths(self.default)
+        known = np.isfinite(both) & (sk.OBS_PARENTS >= 0)
+        ratio = np.median(both[known] / default[known]) if known.any() else 1.0
+        return sk.lengths_from_observed(np.where(known, both, default * ratio))
 
     @staticmethod
     def _debiased(samples: np.ndarray) -> np.ndarray:
@@ -70,11 +80,12 @@ class Lengths:
             return
         if self.t0 is None:
             self.t0 = t_ns
-        ok = mask & mask[np.where(sk.PARENTS < 0, sk.ROOT, sk.PARENTS)]
-        ok[sk.ROOT] = False
+        if len(kp3d) < sk.J:                       # BODY_25 rows only: no torso rows
+            kp3d, mask = sk.complete_torso(kp3d), np.r_[mask, np.zeros(sk.J - len(mask), bool)]
+        ok = mask & mask[_OBS_PARENT] & (sk.OBS_PARENTS >= 0)
         if ok.sum() < 6:
             return
-        ln = np.where(ok, sk.bone_lengths(kp3d), np.nan)
+        ln = np.where(ok, observed_distances(kp3d), np.nan)
         self.samples.append(ln)
         self.updates += 1
         del self.samples[:-300]

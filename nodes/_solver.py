@@ -1,7 +1,8 @@
 """The window problem of the reconstruction node: sparse Gauss-Newton with analytic Jacobians.
 
-Variables: x (W, 25, 3) joint positions in the CAMERA frame (metres; x right, y down,
-z forward), frame-major: variable index = (t * 25 + joint) * 3 + axis. Solving in the
+Variables: x (W, J, 3) joint positions in the CAMERA frame (metres; x right, y down,
+z forward), J = kinematics/skeleton.J (the 25 BODY_25 joints and the torso's Spine and
+Chest), frame-major: variable index = (t * J + joint) * 3 + axis. Solving in the
 camera frame keeps the floor estimate out of the variables: the floor enters as a plane
 n . p + d = height above the floor (n unit, pointing up), so a floor update never moves
 the window.
@@ -11,14 +12,15 @@ body's depth for image terms), written as a `Term`: residual rows (N, m) and up 
 "slots", each a joint variable block (base index (N,), Jacobian (N, m, 3)). The same terms
 give the residual vector and the sparse Jacobian (tests, the scipy baseline) and the normal
 equations J^T J, J^T r in LAPACK lower banded form: acceleration couples frame t with t +- 2,
-so the bandwidth is 2 * 75 = 150 whatever W is, and one banded Cholesky solves a step
-(about 1.5 ms at W = 16 on one core). No randomness, fixed iteration counts, one code path:
+so the bandwidth is 2 * 3J (162 for J = 27) whatever W is, and one banded Cholesky solves
+a step (about 1.5 ms at W = 16 on one core). No randomness, fixed iteration counts, one code path:
 the same input gives the same bits.
 
 Stage 1 (SFV-like, Zou et al. 2020 Sec. 4 / Arnab et al. 2019): 2D reprojection weighted by
 confidence, 3D keypoint consistency (absolute camera-frame or root-relative), bone lengths,
 branch rigidity (keeps the pose representable by models/skeleton), acceleration smoothness,
-a weak velocity prior (bridges frames with no person), closeness of emitted frames.
+a weak velocity prior (bridges frames with no person), closeness of emitted frames, and a
+bending prior on the torso's unobserved joints (`_torso_terms`).
 Stage 2: the same plus zero velocity of foot points in contact in two consecutive frames
 (world or image space), a floor term holding them at height 0 and a no-penetration term.
 """
@@ -78,6 +80,11 @@ class Weights:
     w_zv          -- zero-velocity weight (paper: 0.5)
     sigma_floor_m -- contacting foot points towards height 0 (loose: the floor is an estimate)
     sigma_pen_m   -- no foot point below the floor
+    sigma_bend    -- the torso's bending prior, radians per joint: the change of direction at
+                     Spine and at Chest along MidHip-Spine-Chest-Neck (an elastic rod's
+                     bending energy: the bend is spread over both and a straight trunk costs
+                     nothing). It places the unobserved joints; the observations of the
+                     neck, shoulders and head still bend the torso
     huber         -- robust 2D/3D observation residuals beyond this many sigmas (IRLS)
     damping       -- Marquardt damping (times diag(J^T J)) of stage 1
     damping2      -- stage 2 damping: the LM analogue of the paper's one-tenth learning rate
@@ -95,6 +102,7 @@ class Weights:
     w_zv: float = 0.5
     sigma_floor_m: float = 0.03
     sigma_pen_m: float = 0.003
+    sigma_bend: float = 0.2
     huber: float = 2.5
     damping: float = 1e-4
     damping2: float = 1e-3
@@ -107,7 +115,8 @@ class Problem:
     uv_px (W,J,2), conf2d (W,J) in [0,1] (0 = not used); cam = (fx, fy, cx, cy) or None;
     zref_m (W,) the body's depth, scales image residuals to metres;
     obs3d_m (W,J,3) camera frame, mask3d (W,J) bool, rel3d: root-relative (BlazePose world);
-    lengths_m (J,); emit_m (W,J,3) with emitted (W,) bool and emit_foot (W,4) lock weights;
+    J = kinematics/skeleton.J: the torso joints (skeleton.TORSO) are never observed (conf2d 0,
+    mask3d False); lengths_m (J,); emit_m (W,J,3) with emitted (W,) bool and emit_foot (W,4) lock weights;
     zv (W,4) contact weight of the velocity from t-1 to t (row 0 unused), zv_image;
     floor (W,4) contact weight of the floor term; plane = (n (3,), d); penetration: bool.
     """
@@ -263,6 +272,7 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
         # (real 4-camera take, cam03/cam04: PA-MPJPE 150 -> 300 mm, camera height found < 0).
         hold &= pb.mask3d[1:].any(axis=1, keepdims=True)
         hold[:, sk.ROOT] = False
+        hold[:, sk.TORSO] = False               # never observed: the bending prior places them
         hold[:, FOOT] &= pb.zv[1:] <= 0         # a locked foot point stays where it is
         t, k = np.nonzero(hold)
         if len(t):
@@ -279,9 +289,32 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
         t, k = np.nonzero(sj > 0)
         s = sj[t, k]
         out.append(Term((x[t, k] - pb.emit_m[t, k]) * s[:, None], [(_base(t, k), _eye(s, len(t)))]))
+    out.append(_torso_term(x, pb))
     if stage >= 2:
         out += _contact_terms(x, pb)
     return out
+
+
+_ROD = np.array([sk.ROOT, sk.SPINE, sk.CHEST, sk.INDEX["Neck"]])     # MidHip-Spine-Chest-Neck
+
+
+def _torso_term(x: np.ndarray, pb: Problem) -> Term:
+    """Bending prior of the torso: at Spine and at Chest, the difference of the unit
+    directions of the segments before and after, (p1 - p0) / l1 - (p2 - p1) / l2 (~ the
+    bend angle in radians; exact unit vectors where the bone terms hold the lengths). Linear
+    in x. Rows (2W, 3): Spine's of every frame, then Chest's."""
+    W, s = pb.W, 1.0 / pb.weights.sigma_bend
+    inv = 1.0 / np.maximum(pb.lengths_m[_ROD[1:]], 1e-3)                 # (3,) 1 / segment length
+    r = []
+    slots = []
+    for k in (0, 1):                                                     # the joint at _ROD[k + 1]
+        p0, p1, p2 = x[:, _ROD[k]], x[:, _ROD[k + 1]], x[:, _ROD[k + 2]]
+        r.append(((p1 - p0) * inv[k] - (p2 - p1) * inv[k + 1]) * s)
+        slots.append(((-inv[k]) * s, (inv[k] + inv[k + 1]) * s, (-inv[k + 1]) * s))
+    t = np.tile(np.arange(W), 2)
+    joint = [np.repeat(_ROD[i:i + 2], W) for i in range(3)]              # (2W,) per slot
+    coef = [np.repeat([slots[0][i], slots[1][i]], W) for i in range(3)]
+    return Term(np.concatenate(r), [(_base(t, joint[i]), coef[i]) for i in range(3)], key=("bend", W))
 
 
 def _contact_terms(x: np.ndarray, pb: Problem) -> list[Term]:
@@ -322,7 +355,7 @@ def residuals(x: np.ndarray, pb: Problem, stage: int) -> np.ndarray:
 
 
 def jacobian(x: np.ndarray, pb: Problem, stage: int) -> sp.csr_matrix:
-    """Sparse (M, W*75) Jacobian of `residuals`."""
+    """Sparse (M, W * 3J) Jacobian of `residuals`."""
     rows, cols, vals, off = [], [], [], 0
     for tm in terms(x, pb, stage):
         n, m = tm.r.shape

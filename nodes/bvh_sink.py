@@ -1,10 +1,13 @@
 """`bvh:FILE` sink: the reconstructed motion as a BVH file, written at the end of the stream.
 
-Reads: joints (25, 3) world metres with meta["joint_names"] (BODY_25), and rotations
-(25, 4) local w,x,y,z in the kinematics/skeleton convention when present (else they come from
-skeleton.ik(joints)). Hierarchy: the BODY_25 tree of kinematics/skeleton (root MidHip), each
-OFFSET = rest direction (T-pose, facing +Z, left = +X) x the bone length estimated as
-the median over the clip; End Sites 5 cm past each leaf. Units centimetres, Y up.
+Reads: joints (J, 3) world metres with meta["joint_names"] (kinematics/skeleton.NAMES: BODY_25
+and the torso's Spine, Chest), and rotations (J, 4) local w,x,y,z in the kinematics/skeleton
+convention when present (else they come from skeleton.ik(joints)). Frames with the 25 BODY_25
+joints only (recordings made before the torso) get Spine and Chest on the straight
+MidHip-Neck line (skeleton.complete_torso). Hierarchy: the tree of kinematics/skeleton (root
+MidHip; MidHip -> Spine -> Chest -> Neck, shoulders on the Chest), each OFFSET =
+skeleton.rest_offsets (T-pose, facing +Z, left = +X) of the bone lengths estimated as the
+median over the clip; End Sites 5 cm past each leaf. Units centimetres, Y up.
 Channels (kinematics/bvh.make_skeleton): the root has Xposition Yposition Zposition Zrotation
 Xrotation Yrotation, every other joint Zrotation Xrotation Yrotation, intrinsic, degrees
 (R = Rz Rx Ry). Frame Time = the median source-timestamp step (or 1/fps when given).
@@ -16,7 +19,7 @@ the plain layout.
 
 Frames arrive in order. A frame with no `joints` (no person seen yet: the reconstruction has
 nothing to show) is not bad input: it is counted in counters["no_pose"] and left out; a frame
-whose joints are not a full BODY_25 set is rejected (counted, logged).
+whose joints do not include the BODY_25 set is rejected (counted, logged).
 
 A BVH can only be written once the whole clip is known, so every frame taken goes at once
 to a spool on disk, OUT.bvh.part (fixed-size binary records, see SPOOL; nothing is held in
@@ -37,35 +40,39 @@ import numpy as np
 
 from planted.kinematics import bvh, quat, skeleton as sk
 from planted.stream.errors import ConfigError
+from planted.stream.layout import BODY_25
 from planted.stream.options import REQUIRED, RunOptions, option
 from .base import FileSink
 
 log = logging.getLogger("planted")
 END_SITE_M = 0.05
-# one frame in the spool: its index and t_ns, joints (25, 3) m and rotations (25, 4) (has_rot 0: none), little-endian
+# one frame in the spool: its index and t_ns, joints (J, 3) m and rotations (J, 4) (has_rot 0: none), little-endian
 SPOOL = np.dtype([("frame", "<i8"), ("t_ns", "<i8"), ("joints", "<f8", (sk.J, 3)), ("rot", "<f8", (sk.J, 4)),
                   ("has_rot", "u1")])
 
 
-def body25_arrays(frame):
-    """(joints (25, 3) float64, rotations (25, 4) or None) in BODY_25 order, or None."""
+def skeleton_arrays(frame):
+    """(joints (J, 3) float64, rotations (J, 4) or None) in kinematics/skeleton order, picked
+    by meta["joint_names"], or None (no joints, or not all of BODY_25). A frame with the
+    BODY_25 joints but no torso joints (recorded before them) gets Spine and Chest on its
+    straight MidHip-Neck line and no rotations (its rotations were of the torso-less tree)."""
     joints = frame.get("joints")
     if joints is None or joints.ndim != 2 or joints.shape[1] != 3:
         return None
     names = list(frame.meta.get("joint_names") or sk.NAMES[:len(joints)])
-    if names != list(sk.NAMES):
-        if not set(sk.NAMES) <= set(names):
-            return None
-        order = [names.index(n) for n in sk.NAMES]
-    else:
-        order = list(range(sk.J))
+    if len(names) != len(joints) or not set(BODY_25) <= set(names):
+        return None
+    joints = np.asarray(joints, np.float64)
     rot = frame.get("rotations")
-    rot = None if rot is None or rot.shape[0] != len(names) else np.asarray(rot, np.float64)[order]
-    return np.asarray(joints, np.float64)[order], rot
+    rot = None if rot is None or rot.shape[0] != len(names) else np.asarray(rot, np.float64)
+    if not set(sk.NAMES) <= set(names):
+        return sk.complete_torso(joints[[names.index(n) for n in BODY_25]]), None
+    order = [names.index(n) for n in sk.NAMES]
+    return joints[order], None if rot is None else rot[order]
 
 
 def depth_first() -> np.ndarray:
-    """BODY_25 indices in depth-first order from MidHip: the order of a BVH file's joints
+    """Skeleton joint indices in depth-first order from MidHip: the order of a BVH file's joints
     (HIERARCHY and MOTION columns), so the written skeleton is indexed in that order."""
     out = []
 
@@ -81,7 +88,7 @@ DFS = depth_first()
 
 
 def build_skeleton(lengths_m: np.ndarray) -> bvh.Skeleton:
-    """The BVH hierarchy for bone lengths (25,) in metres, joints in DFS order (see DFS)."""
+    """The BVH hierarchy for bone lengths (J,) in metres, joints in DFS order (see DFS)."""
     offsets = sk.rest_offsets(lengths_m)[DFS]
     offsets[0] = 0.0                                  # the root's position is all in its channels
     where = {int(j): k for k, j in enumerate(DFS)}
@@ -92,7 +99,7 @@ def build_skeleton(lengths_m: np.ndarray) -> bvh.Skeleton:
 
 def motion_arrays(joints_m: np.ndarray, rotations: np.ndarray | None, bone_positions: str = "auto",
                   tol_m: float = 0.5e-3):
-    """joints_m (F, 25, 3), rotations (F, 25, 4) or None (BODY_25 order) -> (skeleton, lrot,
+    """joints_m (F, J, 3), rotations (F, J, 4) or None (skeleton order) -> (skeleton, lrot,
     lpos, fk error (F,) m), the last three in the skeleton's (DFS) joint order.
 
     Bone lengths: the clip's median goes into the OFFSETs. When a bone's length varies over
@@ -111,7 +118,7 @@ def motion_arrays(joints_m: np.ndarray, rotations: np.ndarray | None, bone_posit
     cands = []
     if rotations is not None:
         cands.append(quat.normalize(rotations))
-    cands.append(sk.ik(joints_m)[0])
+    cands.append(sk.ik(joints_m, fk_lengths)[0])
     best = None
     for lrot in cands:
         err = np.linalg.norm(sk.fk(lrot, root, fk_lengths) - joints_m, axis=-1).max(axis=-1)
@@ -191,7 +198,7 @@ class BvhSink(FileSink):
         if "joints" not in frame.arrays:
             self.counters["no_pose"] += 1
             return
-        got = body25_arrays(frame)
+        got = skeleton_arrays(frame)
         if got is None:
             self.reject(f"bvh #{frame.frame}", "no BODY_25 joints in the frame; not in the BVH")
             return

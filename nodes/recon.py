@@ -6,11 +6,13 @@ Reads  keypoints2d (25, 3) px + confidence (with frame.camera intrinsics), keypo
        OAK-D depth), contact_state (4,) bool or contacts (4,) probabilities (nodes/contacts.py,
        FOOT_POINTS order); each may be absent.
 Emits  the frame t - lag (lag = 0 live) with
-         joints    (25, 3) float32 world frame: metres, Y up, floor at y = 0 (meta["joint_names"])
-         rotations (25, 4) float32 local rotations of kinematics/skeleton (FK reproduces `joints`)
+         joints    (J, 3) float32 world frame: metres, Y up, floor at y = 0, J = 27: the 25
+                   BODY_25 joints, then the torso's Spine and Chest (meta["joint_names"] =
+                   kinematics/skeleton.NAMES; pick joints by name)
+         rotations (J, 4) float32 local rotations of kinematics/skeleton (FK reproduces `joints`)
          root      (7,)    float32 MidHip position + world rotation
-         bone_lengths (25,) float32 the person's bone lengths (kinematics/skeleton: offsets =
-                   REST_DIRS * bone_lengths; fk(rotations, root[:3], bone_lengths) = joints)
+         bone_lengths (J,) float32 the person's bone lengths (kinematics/skeleton: offsets =
+                   rest_offsets(bone_lengths); fk(rotations, root[:3], bone_lengths) = joints)
        and meta: lag_frames (+= lag), floor {source, height_m, pitch_deg, roll_deg},
        recon {stage, person, observed_2d, observed_3d, intrinsics, lengths, locks, fk_err_mm, ...}.
 
@@ -48,7 +50,7 @@ from planted.nodes._recon_options import ReconOptions
 from planted.nodes._shape import Lengths as _Lengths
 from planted.nodes.base import Node
 from planted.stream.calibration import load as load_calibration
-from planted.stream.layout import BODY_25, FOOT_POINT_INDEX, INDEX, K25
+from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 from planted.stream.messages import Frame
 
 LOCK_MODES = ("auto", "always", "never", "ground")
@@ -195,7 +197,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             cam=cam, zref_m=np.maximum(self.x[:, sk.ROOT, 2], 0.3),
             obs3d_m=np.array([r.obs3d for r in rows]), mask3d=np.array([r.mask3d for r in rows]),
             rel3d=rel3d, lengths_m=self.lengths.value,
-            emit_m=np.array([r.emit_cam if r.emitted else np.zeros((K25, 3)) for r in rows]),
+            emit_m=np.array([r.emit_cam if r.emitted else np.zeros((sk.J, 3)) for r in rows]),
             emitted=emitted, emit_foot=lock * emitted[:, None], zv=zv,
             floor=lock * use_floor,         # never / ground: every lock is 0, so are these
             plane=self.floor.plane, penetration=use_floor, zv_image=self.zv_image,
@@ -342,7 +344,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         # Every solver step ends in a retraction with the current lengths, so the window is a
         # pose of the skeleton: the rotations of its IK reproduce it by FK (fk_err_mm).
         joints = self.floor.to_world(self.x[e])
-        lrot, root = sk.ik(joints)
+        lrot, root = sk.ik(joints, self.lengths.value)
         row.emitted, row.emit_cam = True, self.x[e].copy()
         fk_err = float(np.abs(sk.bone_lengths(joints)[sk.BONES] - self.lengths.value[sk.BONES]).max())
         floor_from = row.evidence if self.foot_lock == "ground" else row.contact
@@ -354,7 +356,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         g.arrays["rotations"] = lrot.astype(np.float32)
         g.arrays["root"] = np.r_[joints[sk.ROOT], lrot[sk.ROOT]].astype(np.float32)
         g.arrays["bone_lengths"] = self.lengths.value.astype(np.float32)
-        g.meta["joint_names"] = list(BODY_25)
+        g.meta["joint_names"] = list(sk.NAMES)
         g.meta["lag_frames"] = int(g.meta.get("lag_frames", 0)) + self.lag
         g.meta["floor"] = self.floor.info()
         g.meta["recon"] = {

@@ -2,9 +2,10 @@
 retargeting clients (VSeeFace, Warudo, VirtualMotionCapture, EVMC4U in Unity), plus a
 VMC decoder used by the tests and tools. docs/vmc.md gives the bone mapping and frames.
 
-Reads: joints (25, 3) world metres (Y up, right-handed, facing +Z, left = +X) with
-meta["joint_names"] in BODY_25 names, and rotations (25, 4) local (w, x, y, z) in the
-kinematics/skeleton convention (when absent, they come from skeleton.ik(joints)).
+Reads: joints (J, 3) world metres (Y up, right-handed, facing +Z, left = +X) with
+meta["joint_names"] (kinematics/skeleton.NAMES: BODY_25 and the torso's Spine, Chest; a frame
+with BODY_25 only gets them on its straight MidHip-Neck line), and rotations (J, 4) local
+(w, x, y, z) in the kinematics/skeleton convention (when absent, from skeleton.ik(joints)).
 Emits per frame, in bundles that each fit one UDP datagram (max_datagram_bytes):
     /VMC/Ext/Root/Pos "root" p.xyz q.xyzw       the floor point under the pelvis, no rotation
     /VMC/Ext/Bone/Pos NAME p.xyz q.xyzw         local position/rotation per Unity HumanBodyBones
@@ -29,32 +30,34 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 
 from planted.kinematics import quat, skeleton as sk
 from planted.stream.errors import ConfigError
-from planted.stream.layout import INDEX
 from planted.stream.options import RunOptions, option
 
 from .base import Sink
-from .bvh_sink import body25_arrays
+from .bvh_sink import skeleton_arrays
+
+INDEX = sk.INDEX
 
 log = logging.getLogger("planted")
 DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 39539
 MAX_DATAGRAM_BYTES = 1472          # Ethernet MTU 1500 - IPv4 20 - UDP 8: no IP fragmentation
 _BUNDLE_HEAD = 16                  # "#bundle\0" + 8-byte timetag
 
-# Unity bone -> (Unity parent, BODY_25 joint it sits on, BODY_25 joint whose world rotation it
-# takes). Rotations are relative to the T-pose in both models, so they transfer directly.
-# "Chest" sits halfway up the spine; Spine/Neck/LeftShoulder/RightShoulder/Toes/Hands carry
-# no rotation of their own in the BODY_25 tree (it has no joint for them).
+# Unity bone -> (Unity parent, skeleton joint it sits on, skeleton joint whose world rotation
+# it takes). Rotations are relative to the T-pose in both models, so they transfer directly.
+# Spine and Chest are the skeleton's torso joints (the lumbar bend, the thorax: shoulders and
+# neck ride on it); LeftShoulder/RightShoulder (clavicles) have no joint of their own and take
+# the Chest's rotation (identity locally), as do Toes and Hands theirs.
 BONES = {
     "Hips": (None, "MidHip", "MidHip"),
-    "Spine": ("Hips", "MidHip", "MidHip"),
-    "Chest": ("Spine", "mid:MidHip:Neck", "Neck"),
+    "Spine": ("Hips", "Spine", "Spine"),
+    "Chest": ("Spine", "Chest", "Chest"),
     "Neck": ("Chest", "Neck", "Neck"),
     "Head": ("Neck", "Nose", "Nose"),
-    "LeftShoulder": ("Chest", "Neck", "Neck"),
+    "LeftShoulder": ("Chest", "Neck", "Chest"),
     "LeftUpperArm": ("LeftShoulder", "LShoulder", "LShoulder"),
     "LeftLowerArm": ("LeftUpperArm", "LElbow", "LElbow"),
     "LeftHand": ("LeftLowerArm", "LWrist", "LWrist"),
-    "RightShoulder": ("Chest", "Neck", "Neck"),
+    "RightShoulder": ("Chest", "Neck", "Chest"),
     "RightUpperArm": ("RightShoulder", "RShoulder", "RShoulder"),
     "RightLowerArm": ("RightUpperArm", "RElbow", "RElbow"),
     "RightHand": ("RightLowerArm", "RWrist", "RWrist"),
@@ -87,8 +90,9 @@ def from_unity_quat(q_xyzw: np.ndarray) -> np.ndarray:
     return np.stack([q[..., 3], q[..., 0], -q[..., 1], -q[..., 2]], -1)
 
 
-# BONES as index arrays for vectorised conversion: where each bone sits (a pair of BODY_25
-# joints averaged; the same joint twice for most), whose rotation it takes, its parent row.
+# BONES as index arrays for vectorised conversion: where each bone sits (a pair of skeleton
+# joints averaged, written "mid:A:B"; the same joint twice for most), whose rotation it takes,
+# its parent row.
 _NAMES = list(BONES)
 _AT = np.array([[INDEX[x] for x in (at.split(":")[1:] if at.startswith("mid:") else (at, at))]
                 for _, at, _ in BONES.values()])
@@ -96,16 +100,16 @@ _ROT = np.array([INDEX[r] for _, _, r in BONES.values()])
 _PARENT = np.array([-1 if p is None else _NAMES.index(p) for p, _, _ in BONES.values()])
 
 
-# The BODY_25 tree by depth below the root (parents first): world rotations a level at a time.
+# The skeleton's tree by depth below the root (parents first): world rotations a level at a time.
 _DEPTH = np.zeros(sk.J, int)
 for _j in sk.ORDER[1:]:
     _DEPTH[_j] = _DEPTH[sk.PARENTS[_j]] + 1
 _LEVELS = [sk.ORDER[_DEPTH[sk.ORDER] == d] for d in range(1, _DEPTH.max() + 1)]
 
 
-def body25_pose(frame) -> tuple[np.ndarray, np.ndarray] | None:
-    """(joints (25, 3), world rotations (25, 4) w,x,y,z) of a frame in BODY_25 order, or None."""
-    got = body25_arrays(frame)
+def skeleton_pose(frame) -> tuple[np.ndarray, np.ndarray] | None:
+    """(joints (J, 3), world rotations (J, 4) w,x,y,z) of a frame in skeleton order, or None."""
+    got = skeleton_arrays(frame)
     if got is None:
         return None
     joints, rot = got
@@ -143,7 +147,7 @@ def _msg(address: str, *args) -> bytes:
 def frame_messages(frame) -> list:
     """The OSC messages (pythonosc OscMessage) for one frame, OK and T last."""
     msgs = []
-    pose = body25_pose(frame)
+    pose = skeleton_pose(frame)
     if pose is not None:
         root, bones = vmc_bones(*pose)
         msgs.append(_msg("/VMC/Ext/Root/Pos", "root", *to_unity_pos(root).tolist(), 0.0, 0.0, 0.0, 1.0))

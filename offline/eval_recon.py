@@ -25,7 +25,7 @@ import numpy as np
 
 from planted.offline import mocap, synth
 from planted.nodes.cleanup import CleanupNode
-from planted.stream.layout import FOOT_POINT_INDEX, INDEX
+from planted.stream.layout import BODY_25, FOOT_POINT_INDEX, INDEX
 from planted.stream.messages import Frame
 
 ROOT = INDEX["MidHip"]
@@ -162,9 +162,16 @@ def run_contacts(obs: Obs, kp2d, kp3d, variant: str = "causal"):
     return np.array([g["contact_state"] for g in out], bool), np.array([g["contacts"] for g in out], np.float32)
 
 
+def body25_joints(g) -> np.ndarray:
+    """(25, 3) float64: a frame's `joints` in BODY_25 order, picked by meta["joint_names"]
+    (the reconstruction's skeleton has torso joints too; metrics stay over BODY_25)."""
+    names = list(g.meta.get("joint_names") or BODY_25)
+    return g["joints"].astype(np.float64)[[names.index(n) for n in BODY_25]]
+
+
 def run_recon(obs: Obs, k2d, k3d, contact_state=None, intrinsics: bool = True, **params):
-    """ReconNode over the take. Returns world joints (F, 25, 3) as emitted, camera-frame
-    joints (F, 25, 3), per-frame seconds, lag."""
+    """ReconNode over the take. Returns world joints (F, 25, 3) as emitted (the BODY_25
+    joints, picked by name), camera-frame joints (F, 25, 3), per-frame seconds, lag."""
     from planted.nodes.recon import ReconNode
     node = ReconNode(**params)
     world, cam, ts = [], [], []
@@ -175,7 +182,7 @@ def run_recon(obs: Obs, k2d, k3d, contact_state=None, intrinsics: bool = True, *
                 world.append(np.full((25, 3), np.nan))
                 cam.append(np.full((25, 3), np.nan))
                 continue
-            j = g["joints"].astype(np.float64)
+            j = body25_joints(g)
             world.append(j)
             cam.append(node.floor.to_camera(j))
     for f in _frames(obs, k2d, k3d, contact_state, intrinsics):
@@ -384,7 +391,7 @@ def _contact_speed(frames) -> tuple | None:
                     if "joints" not in r.arrays:
                         continue
                     (fx, fy, cx, cy), _ = recon._camera(r)
-                    pc = recon.floor.to_camera(r["joints"].astype(np.float64))[FOOT_POINT_INDEX]
+                    pc = recon.floor.to_camera(body25_joints(r))[FOOT_POINT_INDEX]
                     rec_px.append(np.c_[pc[:, 0] / pc[:, 2] * fx + cx, pc[:, 1] / pc[:, 2] * fy + cy])
                     clean_px.append(h["keypoints2d"][FOOT_POINT_INDEX])
                     raw_px.append(raw[FOOT_POINT_INDEX] if raw is not None and raw.shape[0] == 25 else np.zeros((4, 3)))

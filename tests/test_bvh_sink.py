@@ -34,10 +34,10 @@ def _joints(frames):
 
 
 def _project_fk(path: Path):
-    """Read with the project's loader; FK positions back in BODY_25 order."""
+    """Read with the project's loader; FK positions back in skeleton order (sk.NAMES)."""
     m = pbvh.read_bvh(path)
-    assert sorted(m.skeleton.names) == sorted(BODY_25)
-    order = [m.skeleton.names.index(n) for n in BODY_25]
+    assert sorted(m.skeleton.names) == sorted(sk.NAMES)
+    order = [m.skeleton.names.index(n) for n in sk.NAMES]
     return m, m.fk()[1][:, order]
 
 
@@ -51,8 +51,12 @@ def test_walk_with_rotations_reads_back_within_1mm(tmp_path):
     assert sink.counters["frames_written"] == 45 and sink.counters["fk_error_max_um"] < 1000
     # The hierarchy carries the estimated bone lengths.
     lengths = np.linalg.norm(m.skeleton.offsets_m, axis=1)
-    want = sk.DEFAULT_LENGTHS_M[[BODY_25.index(n) for n in m.skeleton.names]]
+    want = sk.DEFAULT_LENGTHS_M[[sk.NAMES.index(n) for n in m.skeleton.names]]
     assert lengths[1:] == pytest.approx(want[1:], abs=1e-6)
+    # The torso: MidHip -> Spine -> Chest -> Neck, the shoulders on the Chest.
+    parent = {n: m.skeleton.names[p] if p >= 0 else None for n, p in zip(m.skeleton.names, m.skeleton.parents)}
+    assert [parent[n] for n in ("Spine", "Chest", "Neck", "LShoulder", "RShoulder", "LHip")] == \
+        ["MidHip", "Spine", "Chest", "Chest", "Chest", "MidHip"]
 
 
 @requires(BANDAI)
@@ -61,15 +65,31 @@ def test_recorded_joints_without_rotations_via_ik(tmp_path):
     path = sorted(BANDAI.rglob("*_walk_normal_001.bvh.gz"))[0]
     src = pbvh.read_bvh(path)
     # A real clip, made exactly representable: IK then FK with the clip's median lengths.
-    raw = mocap.body25_world(src)[:60]
+    raw = sk.complete_torso(mocap.body25_world(src)[:60])
     lengths = np.median(sk.bone_lengths(raw), axis=0)
-    lrot, root = sk.ik(raw)
+    lrot, root = sk.ik(raw, lengths)
     pos = sk.fk(lrot, root[:, :3], lengths)
     frames = [Frame(frame=i, t_ns=int(i * src.frame_time_s * 1e9), arrays={"joints": pos[i].astype(np.float32)},
-                    meta={"joint_names": list(BODY_25)}) for i in range(len(pos))]
+                    meta={"joint_names": list(sk.NAMES)}) for i in range(len(pos))]
     _run(frames, tmp_path / "clip.bvh.gz")
     m, got = _project_fk(tmp_path / "clip.bvh.gz")
     assert np.linalg.norm(got - _joints(frames), axis=-1).max() < 1e-3
+
+
+def test_body25_only_frames_get_a_straight_torso(tmp_path):
+    """Frames with the 25 BODY_25 joints only (recorded before the torso joints): the BVH
+    has Spine and Chest on the MidHip-Neck line and reproduces the BODY_25 joints."""
+    frames = walk_frames(10)
+    for f in frames:
+        f.arrays["joints"] = f.arrays["joints"][:25]
+        f.meta["joint_names"] = list(BODY_25)
+        del f.arrays["rotations"]
+    sink = _run(frames, tmp_path / "old.bvh")
+    assert sink.counters["frames_written"] == 10 and not sink.counters.get("rejected")
+    _, pos = _project_fk(tmp_path / "old.bvh")
+    want = _joints(frames)
+    assert np.linalg.norm(pos[:, :25] - want, axis=-1).max() < 1e-3
+    assert np.abs(pos[:, sk.TORSO] - sk.complete_torso(want)[:, sk.TORSO]).max() < 1e-3
 
 
 def _growing(frames):
@@ -94,7 +114,7 @@ def test_third_party_parser_agrees(tmp_path, growing):
     out = tmp_path / "walk.bvh"
     _run(frames, out)
     doc = bvh_mod.Bvh(out.read_text())
-    assert doc.get_joints_names() == [BODY_25[i] for i in DFS]
+    assert doc.get_joints_names() == [sk.NAMES[i] for i in DFS]
     assert doc.nframes == 20 and doc.frame_time == pytest.approx(0.04)
     root = "MidHip"
     assert doc.joint_channels(root) == ["Xposition", "Yposition", "Zposition",
@@ -120,7 +140,7 @@ def test_third_party_parser_agrees(tmp_path, growing):
                 pp, pq = g[parent[n]]
                 g[n] = (pp + quat.rotate(pq, off), quat.mul(pq, q))
             pos[f, k] = g[n][0]
-    want = _joints(frames)[:, [BODY_25.index(n) for n in names]]
+    want = _joints(frames)[:, [sk.NAMES.index(n) for n in names]]
     assert np.linalg.norm(pos - want, axis=-1).max() < 1e-3
 
 
@@ -137,7 +157,7 @@ def test_varying_bone_lengths_still_within_1mm(tmp_path):
 def test_bad_frames_are_rejected_and_counted(tmp_path):
     frames = walk_frames(5)
     bad = frames[1].copy(frame=99, t_ns=frames[1].t_ns + 1)
-    bad.arrays["joints"] = bad.arrays["joints"][:20]                     # not a BODY_25 set
+    bad.arrays["joints"] = bad.arrays["joints"][:20]                     # not all of BODY_25
     bad.meta["joint_names"] = bad.meta["joint_names"][:20]
     frames.insert(2, bad)
     sink = _run(frames, tmp_path / "x.bvh")

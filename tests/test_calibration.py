@@ -174,7 +174,7 @@ def test_recon_uses_the_calibration_and_undistorts(tmp_path):
     out = node.process(f)
     assert out[0].meta["recon"]["intrinsics"] == "calibration"
     assert node._camera(f)[0] == pytest.approx((1500, 1490, 530, 950))
-    uv = node.rows[-1].uv
+    uv = node.rows[-1].uv[:25]                                # its BODY_25 rows (then the torso joints)
     assert np.abs(uv - kp[:, :2]).max() > 1.0                 # the distortion was taken out
     assert uv == pytest.approx(C.load(p).undistort_px(kp[:, :2]), abs=1e-6)
 

@@ -75,7 +75,9 @@ def test_planted_feet_hold_still_after_stage_2(walk):
 def test_rotations_reproduce_joints_and_meta(walk):
     out = _run(ReconNode(), _frames(*walk))
     g = out[-1]
-    assert g.meta["joint_names"][sk.ROOT] == "MidHip" and g["joints"].dtype == np.float32
+    assert g.meta["joint_names"] == list(sk.NAMES) and g["joints"].dtype == np.float32
+    assert g["joints"].shape == (sk.J, 3) and g["rotations"].shape == (sk.J, 4) and g["bone_lengths"].shape == (sk.J,)
+    assert {"Spine", "Chest"} <= set(g.meta["joint_names"])     # the torso joints are emitted too
     assert set(g.meta["floor"]) >= {"source", "height_m", "pitch_deg"} and g.meta["lag_frames"] == 0
     for g in out[::10]:
         q = g["rotations"].astype(np.float64)
@@ -229,10 +231,10 @@ def test_mirrored_clip_gives_the_mirrored_reconstruction(walk):
         out += node.flush()
         return np.array([node.floor.to_camera(g["joints"].astype(np.float64)) for g in out])
     cam = run(k2, k3, take.contacts)
-    back = run(k2m, k3m, take.contacts[:, MIRROR_FEET])[:, MIRROR]
+    back = run(k2m, k3m, take.contacts[:, MIRROR_FEET])[:, np.r_[MIRROR, sk.TORSO]]   # the torso mirrors onto itself
     back[..., 0] *= -1
     assert np.abs(back - cam).max() < 1e-3
     gt = take.kp3d_cam_m
-    err = np.linalg.norm(cam - gt, axis=-1).mean(0)
-    err_m = np.linalg.norm(back - gt, axis=-1).mean(0)
+    err = np.linalg.norm(cam[:, sk.BODY25] - gt, axis=-1).mean(0)
+    err_m = np.linalg.norm(back[:, sk.BODY25] - gt, axis=-1).mean(0)
     assert np.abs(err - err_m).max() < 5e-4

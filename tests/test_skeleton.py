@@ -13,10 +13,13 @@ def _random_pose(n, seed=0):
     return lengths, lrot, root
 
 
-def test_tree_covers_body25_with_midhip_root():
-    assert len(sk.PARENTS) == len(BODY_25) == 25
+def test_tree_covers_body25_and_the_torso_with_midhip_root():
+    assert len(sk.PARENTS) == sk.J == len(BODY_25) + 2 and sk.NAMES[:25] == BODY_25
     assert sk.PARENTS[INDEX["MidHip"]] == -1 and (sk.PARENTS == -1).sum() == 1
-    assert sorted(sk.ORDER) == list(range(25))
+    assert sorted(sk.ORDER) == list(range(sk.J))
+    # the torso: MidHip -> Spine -> Chest -> Neck; hips on the pelvis, shoulders on the chest
+    assert [sk.NAMES[sk.PARENTS[sk.INDEX[n]]] for n in ("Spine", "Chest", "Neck", "RShoulder", "LHip")] == \
+        ["MidHip", "Spine", "Chest", "Chest", "MidHip"]
     seen = set()
     for j in sk.ORDER:                       # parents come before children in ORDER
         assert sk.PARENTS[j] < 0 or sk.PARENTS[j] in seen
@@ -87,7 +90,7 @@ def test_branch_pairs_hold_under_rotation():
 def test_retract_equals_fk_of_ik():
     lengths, lrot, root = _random_pose(30, seed=5)
     p = sk.fk(lrot, root, lengths) + np.random.default_rng(6).normal(0, 0.03, (30, sk.J, 3))
-    lr, r7 = sk.ik(p)
+    lr, r7 = sk.ik(p, lengths)
     want = sk.fk(lr, r7[..., :3], lengths)
     assert np.abs(sk.retract(p, lengths) - want).max() < 1e-9
     assert np.allclose(sk.bone_lengths(want)[:, sk.BONES], lengths[sk.BONES])
@@ -110,7 +113,7 @@ def test_retract_feet_first_keeps_heels_and_is_representable():
         assert np.abs(q[reach, heel] - noisy[reach, heel]).max() < 1e-9
 
 
-_MIRROR = np.array([INDEX[("R" + n[1:]) if n[0] == "L" else ("L" + n[1:]) if n[0] == "R" else n] for n in BODY_25])
+_MIRROR = np.array([sk.INDEX[("R" + n[1:]) if n[0] == "L" else ("L" + n[1:]) if n[0] == "R" else n] for n in sk.NAMES])
 
 
 def _mirror(p):
@@ -130,7 +133,7 @@ def test_ik_and_retract_are_mirror_symmetric():
         q = sk.retract(p, lengths, feet_first=feet_first)
         qm = sk.retract(_mirror(p), lengths, feet_first=feet_first)
         assert np.abs(_mirror(qm) - q).max() < 1e-9
-    lr, r7 = sk.ik(_mirror(p))
+    lr, r7 = sk.ik(_mirror(p), lengths)
     assert np.abs(_mirror(sk.fk(lr, r7[..., :3], lengths)) - sk.retract(p, lengths)).max() < 1e-9
 
 

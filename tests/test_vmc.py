@@ -20,7 +20,7 @@ from planted.kinematics import quat, skeleton as sk
 from planted.nodes.vmc import (BONES, MAX_DATAGRAM_BYTES, OscError, VmcDecoder, VmcSink, frame_messages,
                        from_unity_quat, pack_bundles, parse_osc, to_unity_pos, to_unity_quat)
 from tests.conftest import requires
-from tests.testpose import tpose_frame, walk_frames
+from tests.testpose import pose_frame, tpose_frame, walk_frames
 from planted.stream.errors import ConfigError
 from planted.stream.layout import BODY_25, INDEX
 from planted.stream.messages import Frame
@@ -130,6 +130,30 @@ def test_tpose_sends_identity_rotations_and_hip_height():
     assert max(sizes) <= MAX_DATAGRAM_BYTES and len(sizes) >= 2   # split: 21 bones > 1472 B
 
 
+def test_bent_torso_sends_spine_and_chest_rotations():
+    """A torso bent sideways at the Spine and forwards at the Chest: VMC Spine and Chest carry
+    those rotations (identity before the body model had torso joints), from the frame's
+    rotations and from IK of its joints alike; the neck above them stays straight."""
+    lrot = quat.identity((sk.J,))
+    lrot[sk.SPINE] = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), 0.25)
+    lrot[sk.CHEST] = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), 0.3)
+    with_rot = pose_frame(lrot, np.zeros(3))
+    joints_only = pose_frame(lrot, np.zeros(3))
+    del joints_only.arrays["rotations"]
+    rx = UdpReceiver()
+    try:
+        _send([with_rot, joints_only], rx.port)
+        got, _ = rx.frames(2)
+    finally:
+        rx.close()
+    for vf in got:
+        for name, j in (("Spine", sk.SPINE), ("Chest", sk.CHEST)):
+            q = np.asarray(vf.bones[name][1])
+            assert abs(q[3]) < 0.995, name                                   # not identity
+            assert abs(abs(q @ to_unity_quat(lrot[j])) - 1) < 1e-5, name    # the bend itself
+        assert np.allclose(vf.bones["Neck"][1], [0, 0, 0, 1], atol=1e-5)
+
+
 @requires(BANDAI)
 def test_recorded_clip_round_trips_through_decoder():
     clip = recorded_clip(60)
@@ -142,11 +166,11 @@ def test_recorded_clip_round_trips_through_decoder():
     assert sink.counters["frames"] == 60 and len(sizes) == 60     # one datagram per frame here
     for f, vf in zip(clip, got):
         assert vf.t_s == pytest.approx(f.t_ns * 1e-9, abs=1e-6)
-        j = f["joints"].astype(float)
+        j = sk.complete_torso(f["joints"].astype(float))         # BODY_25 only: a straight torso
         world = vf.world()
         for name, (parent, at, _) in BONES.items():
             if not at.startswith("mid:"):
-                assert np.abs(world[name][0] - j[INDEX[at]]).max() < 1e-5, (f.frame, name)
+                assert np.abs(world[name][0] - j[sk.INDEX[at]]).max() < 1e-5, (f.frame, name)
         for name, (a, b) in LIMBS.items():                       # the rotation alone places the limb
             d = j[INDEX[b]] - j[INDEX[a]]
             rest = sk.REST_DIRS[INDEX[b]]
@@ -193,7 +217,7 @@ OSCDUMP_SENDER = textwrap.dedent("""
     port = int(sys.argv[1])
     dump = subprocess.Popen(["oscdump", "-L", str(port)], stdout=subprocess.PIPE, text=True)
     time.sleep(0.4)
-    from tests.testpose import tpose_frame, walk_frames
+    from tests.testpose import pose_frame, tpose_frame, walk_frames
     from planted.nodes.vmc import VmcSink
     sink = VmcSink("127.0.0.1", port)
     sink.setup()

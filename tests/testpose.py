@@ -10,21 +10,21 @@ from __future__ import annotations
 import numpy as np
 
 from planted.kinematics import quat, skeleton as sk
-from planted.stream.layout import BODY_25, FOOT_POINT_INDEX, INDEX
+from planted.stream.layout import FOOT_POINT_INDEX
 from planted.stream.messages import Frame
 
 X, Y, Z = np.eye(3)
 
 
 def ground(pos_m: np.ndarray) -> np.ndarray:
-    """Lift (..., 25, 3) so the lowest foot point is at y = 0 (per frame)."""
+    """Lift (..., J, 3) so the lowest foot point is at y = 0 (per frame)."""
     low = pos_m[..., FOOT_POINT_INDEX, 1].min(axis=-1)
     return pos_m - low[..., None, None] * Y
 
 
 def pose_frame(lrot: np.ndarray, root_pos_m, i: int = 0, t_ns: int = 0,
                contact=None, lengths_m=sk.DEFAULT_LENGTHS_M, source: str = "test:pose") -> Frame:
-    """A Frame with joints/rotations/root from FK of lrot (25, 4); joints lifted to the floor."""
+    """A Frame with joints/rotations/root from FK of lrot (J, 4); joints lifted to the floor."""
     pos = sk.fk(lrot, np.asarray(root_pos_m, float), lengths_m)
     lift = pos[FOOT_POINT_INDEX, 1].min()
     pos = pos - lift * Y
@@ -33,7 +33,7 @@ def pose_frame(lrot: np.ndarray, root_pos_m, i: int = 0, t_ns: int = 0,
     if contact is not None:
         arrays["contact_state"] = np.asarray(contact, bool)
     return Frame(frame=i, t_ns=t_ns, source=source, arrays=arrays,
-                 meta={"joint_names": list(BODY_25)})
+                 meta={"joint_names": list(sk.NAMES)})
 
 
 def tpose_frame(contact=(True, True, False, False)) -> Frame:
@@ -42,12 +42,12 @@ def tpose_frame(contact=(True, True, False, False)) -> Frame:
 
 
 def walk_lrot(phase_rad: float) -> np.ndarray:
-    """(25, 4) local rotations of a stylised walk at gait phase phase_rad."""
+    """(J, 4) local rotations of a stylised walk at gait phase phase_rad."""
     lrot = quat.identity((sk.J,))
     s = np.sin(phase_rad)
 
     def put(name, axis, ang):
-        lrot[INDEX[name]] = quat.mul(lrot[INDEX[name]], quat.from_axis_angle(axis, ang))
+        lrot[sk.INDEX[name]] = quat.mul(lrot[sk.INDEX[name]], quat.from_axis_angle(axis, ang))
 
     put("LHip", X, -0.45 * s)                 # flexion: the leg swings forward (+Z)
     put("RHip", X, 0.45 * s)
@@ -60,7 +60,7 @@ def walk_lrot(phase_rad: float) -> np.ndarray:
     put("LElbow", Y, -0.3)
     put("RElbow", Y, 0.3)
     put("MidHip", Y, 0.1 * s)                 # pelvis yaw
-    put("Neck", Y, -0.1 * s)
+    put("Chest", Y, -0.1 * s)                 # the thorax counter-rotates
     put("Nose", X, 0.15)
     return quat.normalize(lrot)
 
@@ -83,5 +83,5 @@ def walk_frames(n: int, fps: float = 30.0, speed_mps: float = 0.0, cycle_s: floa
                             arrays={"joints": pos[i].astype(np.float32),
                                     "rotations": lrot[i].astype(np.float32), "root": r,
                                     "contact_state": contact[i]},
-                            meta={"joint_names": list(BODY_25)}))
+                            meta={"joint_names": list(sk.NAMES)}))
     return frames
