@@ -6,8 +6,8 @@ symmetric; it halves the noise); bones never observed get their default
 length times the median ratio of the observed ones. What is measured are BODY_25 distances
 (kinematics/skeleton.OBS_PARENTS: the trunk MidHip-Neck, the shoulder width Neck-Shoulder);
 the torso's unobserved segments MidHip-Spine-Chest-Neck split the measured trunk by the
-stature proportions of skeleton.TORSO_FRACTIONS (skeleton.lengths_from_observed). Then refined by 2 % per frame towards the
-running median of the last 300 frames (10 % every 5th frame) until `refine_s`, then held. Without 3D keypoints the
+stature proportions of skeleton.TORSO_FRACTIONS (skeleton.lengths_from_observed).
+Then refined by 2 % per frame towards the running median of the last 300 frames (10 % every 5th frame) until `refine_s`, then held. Without 3D keypoints the
 defaults (a 1.7 m adult, kinematics/skeleton.DEFAULT_LENGTHS_M) times `scale` are used.
 """
 from __future__ import annotations

@@ -13,14 +13,14 @@ body's depth for image terms), written as a `Term`: residual rows (N, m) and up 
 give the residual vector and the sparse Jacobian (tests, the scipy baseline) and the normal
 equations J^T J, J^T r in LAPACK lower banded form: acceleration couples frame t with t +- 2,
 so the bandwidth is 2 * 3J (162 for J = 27) whatever W is, and one banded Cholesky solves
-a step (about 1.5 ms at W = 16 on one core). No randomness, fixed iteration counts, one code path:
-the same input gives the same bits.
+a step (about 1.5 ms at W = 16 on one core). No randomness, fixed iteration counts, one code
+path: the same input gives the same bits.
 
 Stage 1 (SFV-like, Zou et al. 2020 Sec. 4 / Arnab et al. 2019): 2D reprojection weighted by
 confidence, 3D keypoint consistency (absolute camera-frame or root-relative), bone lengths,
 branch rigidity (keeps the pose representable by models/skeleton), acceleration smoothness,
 a weak velocity prior (bridges frames with no person), closeness of emitted frames, and a
-bending prior on the torso's unobserved joints (`_torso_terms`).
+bending prior on the torso's unobserved joints (`_torso_term`).
 Stage 2: the same plus zero velocity of foot points in contact in two consecutive frames
 (world or image space), a floor term holding them at height 0 and a no-penetration term.
 """
@@ -116,7 +116,8 @@ class Problem:
     zref_m (W,) the body's depth, scales image residuals to metres;
     obs3d_m (W,J,3) camera frame, mask3d (W,J) bool, rel3d: root-relative (BlazePose world);
     J = kinematics/skeleton.J: the torso joints (skeleton.TORSO) are never observed (conf2d 0,
-    mask3d False); lengths_m (J,); emit_m (W,J,3) with emitted (W,) bool and emit_foot (W,4) lock weights;
+    mask3d False); lengths_m (J,); emit_m (W,J,3) with emitted (W,) bool and emit_foot (W,4)
+    lock weights;
     zv (W,4) contact weight of the velocity from t-1 to t (row 0 unused), zv_image;
     floor (W,4) contact weight of the floor term; plane = (n (3,), d); penetration: bool.
     """
