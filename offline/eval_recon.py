@@ -25,7 +25,7 @@ import numpy as np
 
 from planted.offline import mocap, synth
 from planted.nodes.cleanup import CleanupNode
-from planted.stream.layout import FOOT_POINT_INDEX, INDEX
+from planted.stream.layout import BODY_25, FOOT_POINT_INDEX, INDEX
 from planted.stream.messages import Frame
 
 ROOT = INDEX["MidHip"]
@@ -151,9 +151,12 @@ def run_cleanup(obs: Obs):
     return np.array(k2), np.array(k3), float(np.mean(ts))
 
 
+CONTACT_MODELS: dict = {}     # variant -> ONNX file (`--contact-model`); default models/contact_<variant>.onnx
+
+
 def run_contacts(obs: Obs, kp2d, kp3d, variant: str = "causal"):
     from planted.nodes.contacts import ContactNode
-    node = ContactNode(variant=variant)
+    node = ContactNode(variant=variant, model=CONTACT_MODELS.get(variant))
     node.setup()
     out = []
     for f in _frames(obs, kp2d, kp3d):
@@ -162,9 +165,16 @@ def run_contacts(obs: Obs, kp2d, kp3d, variant: str = "causal"):
     return np.array([g["contact_state"] for g in out], bool), np.array([g["contacts"] for g in out], np.float32)
 
 
+def body25_joints(g) -> np.ndarray:
+    """(25, 3) float64: a frame's `joints` in BODY_25 order, picked by meta["joint_names"]
+    (the reconstruction's skeleton has torso joints too; metrics stay over BODY_25)."""
+    names = list(g.meta.get("joint_names") or BODY_25)
+    return g["joints"].astype(np.float64)[[names.index(n) for n in BODY_25]]
+
+
 def run_recon(obs: Obs, k2d, k3d, contact_state=None, intrinsics: bool = True, **params):
-    """ReconNode over the take. Returns world joints (F, 25, 3) as emitted, camera-frame
-    joints (F, 25, 3), per-frame seconds, lag."""
+    """ReconNode over the take. Returns world joints (F, 25, 3) as emitted (the BODY_25
+    joints, picked by name), camera-frame joints (F, 25, 3), per-frame seconds, lag."""
     from planted.nodes.recon import ReconNode
     node = ReconNode(**params)
     world, cam, ts = [], [], []
@@ -175,7 +185,7 @@ def run_recon(obs: Obs, k2d, k3d, contact_state=None, intrinsics: bool = True, *
                 world.append(np.full((25, 3), np.nan))
                 cam.append(np.full((25, 3), np.nan))
                 continue
-            j = g["joints"].astype(np.float64)
+            j = body25_joints(g)
             world.append(j)
             cam.append(node.floor.to_camera(j))
     for f in _frames(obs, k2d, k3d, contact_state, intrinsics):
@@ -384,7 +394,7 @@ def _contact_speed(frames) -> tuple | None:
                     if "joints" not in r.arrays:
                         continue
                     (fx, fy, cx, cy), _ = recon._camera(r)
-                    pc = recon.floor.to_camera(r["joints"].astype(np.float64))[FOOT_POINT_INDEX]
+                    pc = recon.floor.to_camera(body25_joints(r))[FOOT_POINT_INDEX]
                     rec_px.append(np.c_[pc[:, 0] / pc[:, 2] * fx + cx, pc[:, 1] / pc[:, 2] * fy + cy])
                     clean_px.append(h["keypoints2d"][FOOT_POINT_INDEX])
                     raw_px.append(raw[FOOT_POINT_INDEX] if raw is not None and raw.shape[0] == 25 else np.zeros((4, 3)))
@@ -534,9 +544,34 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "and without intrinsics")
     p.add_argument("--replay", action="store_true",
                    help="also the replay quality mode (centred contact model, look-ahead)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a ReconNode option for every reconstruction run (repeatable), e.g. sigma_tie_m=0: "
+                        "an A/B is this command with and without it")
+    p.add_argument("--contact-model", action="append", default=[], metavar="VARIANT=FILE",
+                   help="another ONNX contact model, e.g. causal=data-cache/models/x.onnx")
     p.add_argument("--real", action="store_true", help="also the real OpenPose sequences (image foot speed)")
     p.add_argument("--videos", action="store_true",
                    help="also the real videos (BlazePose; keypoints cached under data-cache/recon-video)")
+
+
+def _recon_params(items: list[str]) -> dict:
+    """["sigma_tie_m=0", "stage2=false"] -> ReconNode keyword arguments (names checked)."""
+    import ast
+    import dataclasses
+    from planted.nodes.recon import ReconNode
+    from planted.stream.errors import ConfigError
+    names = {f.name for f in dataclasses.fields(ReconNode.Options)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            raise ConfigError(f"eval recon: --param {item!r}: want KEY=VALUE with KEY a recon option")
+        low = value.lower()
+        try:
+            out[key] = {"true": True, "false": False}[low] if low in ("true", "false") else ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def run(args) -> int:
@@ -545,6 +580,13 @@ def run(args) -> int:
     params = {"lag": args.lag}
     if args.window:
         params["window"] = args.window
+    params.update(_recon_params(args.param))
+    from planted.stream.errors import ConfigError
+    for kv in getattr(args, "contact_model", None) or []:
+        variant, sep, path = kv.partition("=")
+        if variant not in ("causal", "centred") or not sep:
+            raise ConfigError(f"eval recon: --contact-model {kv!r}: give causal=FILE or centred=FILE")
+        CONTACT_MODELS[variant] = path
     max_frames = min(args.max_frames, 60) if args.quick else args.max_frames
     max_clips = 2 if args.quick else args.max_clips
     for split in args.splits.split(","):
