@@ -67,9 +67,10 @@ def test_a_bent_spine_is_reconstructed_bent():
     err, err_stiff = rel_err(bent), rel_err(stiff)
     upper = [INDEX[n] for n in ("Neck", "RShoulder", "LShoulder", "Nose")]
     # The shoulders and neck follow the bend; a rigid trunk leaves them centimetres off
-    # (measured: 1.7 against 3.0 cm; all joints 1.9 against 5.7 cm).
+    # (measured: 1.7 against 3.0 cm; all joints 1.9 against 5.7 cm on the torso branch alone,
+    # 1.9 against 3.7 cm once the root tie and lock onset of the other issue-10 work merged).
     assert err[:, upper].mean() < 0.025 and err[:, upper].mean() < 0.7 * err_stiff[:, upper].mean()
-    assert err.mean() < 0.5 * err_stiff.mean()
+    assert err.mean() < 0.7 * err_stiff.mean()
     tilt, tilt_true, tilt_stiff = (_axis_tilt_deg(p[late]) for p in (bent, truth, stiff))
     assert tilt_true.mean() > 20
     # measured: 17.8 degrees of the true 21.9 (sigma_bend 0.2 rad; 0.1: 12.4, 0.3: 20.0), stiff 8.5
