@@ -497,9 +497,7 @@ def _plan(ts: list, n: int, size: int):
 def _const_hessian(tm: Term, n: int, size: int) -> np.ndarray:
     key = tm.const + (n,)
     if key not in _CONST_CACHE:
-        index = _hessian_index(tm, n)
-        i = np.concatenate([ix for _, _, ix, _ in index])
-        _CONST_CACHE[key] = np.bincount(i, np.concatenate(_pair_values(tm, index)), minlength=size)
+        _CONST_CACHE[key] = np.bincount(*_hessian_entries(tm, n), minlength=size)
     return key
 
 
@@ -516,6 +514,12 @@ def _pair_values(tm: Term, pairs) -> list:
             v = blk[:, _LOWER[:, 0], _LOWER[:, 1]] if pick == "lower" else blk
         val.append(np.ravel(v))
     return val
+
+
+def _hessian_entries(tm: Term, n: int):
+    """Flat banded indices and values of J^T J for one term (built anew: no cache)."""
+    index = _hessian_index(tm, n)
+    return np.concatenate([ix for _, _, ix, _ in index]), np.concatenate(_pair_values(tm, index))
 
 
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):
