@@ -17,6 +17,9 @@ Per run:
              schedule, give the spread: p99 - p50 of arrival - (first arrival + t))
   CPU        user + system time of the run's processes (supervisor and nodes) from 3 s after
              the start (start-up done) to the source's last frame, as % of two cores
+--levers adds a run with two of the issue's levers as configuration: the lite landmark
+model (`--param source.model=lite`; its accuracy cost is not measured here) and the preview
+rendered at 640x360 (`--param web.width=640 --param web.height=360`).
 Targets (issue 14): zero drops, latency p99 <= 50 ms, CPU <= 75 % of two cores.
 """
 from __future__ import annotations
@@ -82,7 +85,8 @@ def tree_ticks(root: int) -> int:
     return total
 
 
-def one_run(fps: float, frames: int, preview: bool, tmp: Path) -> dict:
+def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "full",
+            preview_size: tuple[int, int] = (1280, 720)) -> dict:
     from planted.stream.graphs import standard_graph
     from planted.stream.runner import run_graph
     from planted.stream.paths import SHARED_DATA
@@ -90,7 +94,10 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path) -> dict:
     rx = Receiver()
     rx.start()
     sinks = (["web:0"] if preview else []) + [f"vmc:127.0.0.1:{rx.port}", f"mcap:{tmp / 'live.mcap'}"]
-    g = standard_graph(f"video:{video}", sinks, {"source": {"pace_fps": fps, "max_frames": frames}})
+    params = {"source": {"pace_fps": fps, "max_frames": frames, "model": model}}
+    if preview:
+        params["web"] = {"width": preview_size[0], "height": preview_size[1]}
+    g = standard_graph(f"video:{video}", sinks, params)
     cpu: dict = {}
     t_start = time.monotonic()
 
@@ -129,6 +136,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--levers", action="store_true",
+                    help="a third run: the lite landmark model and the preview at 640x360")
     a = ap.parse_args(argv)
     print(f"live bench: hybrik_taiji.mp4 paced at {a.fps:g} fps, {a.frames} frames; load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared: timings are noisy)")
@@ -139,12 +148,16 @@ def main(argv=None) -> int:
                 r = one_run(a.fps, a.frames, preview, Path(tmp))
                 r["name"] = "web + vmc + mcap" if preview else "vmc + mcap (no preview)"
                 rows.append(r)
+            if a.levers:
+                r = one_run(a.fps, a.frames, True, Path(tmp), "lite", (640, 360))
+                r["name"] = "lite, web 640x360 + ..."
+                rows.append(r)
     print(f"\n{'sinks':24s} {'drops':>5s} {'late':>5s} {'recv':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
           f"{'spread ms':>9s} {'CPU %':>6s}  exit")
     for r in rows:
         print(f"{r['name']:24s} {r['drops']:5d} {r['late']:5d} {r['received']:4d}/{r['frames']:<4d} "
               f"{r['p50']:7.1f} {r['p99']:7.1f} {r['spread_ms']:9.1f} {r['cpu']:6.1f}  {r['exit']}")
-    full = [r for r in rows if r["name"].startswith("web")]
+    full = [r for r in rows if r["name"].startswith("web")]    # the default models and size
     ok = all(r["drops"] == 0 and r["p99"] <= 50 and r["cpu"] <= 75 for r in full)
     print(f"targets with the preview (0 drops, p99 <= 50 ms, CPU <= 75 % of {CORES} cores): "
           f"{'met' if ok else 'MISSED'}")
