@@ -149,6 +149,22 @@ def rest_dirs(lengths_m: np.ndarray) -> np.ndarray:
     (from the Chest), which sit level with the Neck: height h = the Chest-Neck length, at most
     60 degrees up (a shoulder shorter than the neck segment, only in random tests)."""
     L = np.asarray(lengths_m, np.float64)
+    if L.ndim == 1:                  # one person's lengths, held after shape_s: cached (read-only)
+        key = L.tobytes()
+        out = _REST_DIRS_CACHE.get(key)
+        if out is None:
+            if len(_REST_DIRS_CACHE) >= 64:
+                _REST_DIRS_CACHE.clear()
+            out = _REST_DIRS_CACHE[key] = _rest_dirs(L)
+            out.setflags(write=False)
+        return out
+    return _rest_dirs(L)
+
+
+_REST_DIRS_CACHE: dict = {}
+
+
+def _rest_dirs(L: np.ndarray) -> np.ndarray:
     ls = L[..., SHOULDERS]                                               # (..., 2)
     h = np.minimum(L[..., INDEX["Neck"], None], ls * np.sin(np.pi / 3))
     w = np.sqrt(np.maximum(ls * ls - h * h, 0.0))
