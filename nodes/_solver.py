@@ -436,6 +436,7 @@ def _full(jac):
 
 
 _LOWER = np.array([(i, j) for i in range(3) for j in range(3) if i >= j])
+_LOWER_FLAT = _LOWER[:, 0] * 3 + _LOWER[:, 1]          # the same entries of a flattened 3x3 block
 _CONST_CACHE: dict = {}
 
 
@@ -511,7 +512,7 @@ def _pair_values(tm: Term, pairs) -> list:
             v = np.repeat(ja * jb, 3)
         else:
             blk = np.einsum("nmi,nmj->nij", _full(ja), _full(jb))
-            v = blk[:, _LOWER[:, 0], _LOWER[:, 1]] if pick == "lower" else blk
+            v = blk.reshape(-1, 9)[:, _LOWER_FLAT] if pick == "lower" else blk
         val.append(np.ravel(v))
     return val
 
