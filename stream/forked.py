@@ -26,7 +26,8 @@ import traceback
 
 
 def enabled() -> bool:
-    return os.environ.get("PLANTED_FORK", "1") != "0" and hasattr(os, "fork")
+    """Linux only: elsewhere (macOS) fork without exec is unsafe with some system libraries."""
+    return os.environ.get("PLANTED_FORK", "1") != "0" and sys.platform.startswith("linux")
 
 
 def _reset_logging() -> None:
