@@ -9,7 +9,9 @@ recon -> sinks, processes mode, live flow (latest wins: a frame a node cannot ta
 is dropped and counted). Sinks: web:0 (the preview, rendered and JPEG-encoded per frame),
 vmc:127.0.0.1:PORT (a UDP socket in this process receives every datagram), mcap:FILE.
 Per run:
-  drops      frames dropped anywhere in the graph, and frames the source read late
+  drops      frames dropped anywhere in the graph plus frames the source skipped (it plays the
+             video like a camera, skip_late: a frame it has no time for is dropped and
+             counted, never queued); late: frames it found more than a period overdue
   received   frames whose /VMC/Ext/T reached the UDP receiver
   latency    capture instant -> last VMC datagram sent (the VMC sink's own figure: the
              capture hop, monotonic, is stamped by the source when it reads the image);
@@ -94,7 +96,7 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "ful
     rx = Receiver()
     rx.start()
     sinks = (["web:0"] if preview else []) + [f"vmc:127.0.0.1:{rx.port}", f"mcap:{tmp / 'live.mcap'}"]
-    params = {"source": {"pace_fps": fps, "max_frames": frames, "model": model}}
+    params = {"source": {"pace_fps": fps, "max_frames": frames, "model": model, "skip_late": True}}
     if preview:
         params["web"] = {"width": preview_size[0], "height": preview_size[1]}
     g = standard_graph(f"video:{video}", sinks, params)
@@ -103,12 +105,13 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "ful
 
     def sample():                                   # steady state: after start-up, before the end
         t_a = t_start + 3.0
-        t_b = t_start + 1.0 + frames / fps          # start-up ~1 s (bench/start.py)
+        t_b = t_start + frames / fps - 0.5          # before the last frame (start-up ~1 s: bench/start.py)
         time.sleep(max(0.0, t_a - time.monotonic()))
         a, ta = tree_ticks(os.getpid()), time.monotonic()
         time.sleep(max(0.5, t_b - time.monotonic()))
         b, tb = tree_ticks(os.getpid()), time.monotonic()
-        cpu["pct"] = 100.0 * (b - a) / TICK / (tb - ta) / CORES
+        # a node that ended between the samples takes its ticks along: no figure then
+        cpu["pct"] = 100.0 * (b - a) / TICK / (tb - ta) / CORES if b >= a else float("nan")
         cpu["window_s"] = tb - ta
     th = threading.Thread(target=sample, daemon=True)
     th.start()
@@ -123,7 +126,8 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "ful
     arr = np.array([a for a, _ in got], np.float64)
     ts = np.array([t for _, t in got], np.float64)
     spread = (arr - arr[0]) * 1e-9 - (ts - ts[0]) if len(got) else np.zeros(1)
-    return {"drops": res.total("drops"), "late": int(src.get("late", 0)), "received": len(got),
+    return {"drops": res.total("drops") + int(src.get("skipped", 0)), "late": int(src.get("late", 0)),
+            "received": len(got),
             "frames": frames, "p50": vmc.get("e2e_latency_p50_us", 0) / 1e3,
             "p99": vmc.get("e2e_latency_p99_us", 0) / 1e3,
             "spread_ms": float(np.percentile(spread, 99) - np.percentile(spread, 50)) * 1e3,

@@ -76,6 +76,9 @@ class VideoSourceOptions(IntrinsicsOptions, PoseOptions):
     path: str = option(REQUIRED, "the video file (video:FILE); paced at its own frame rate unless --fast")
     pace_fps: float = option(0.0, "play the file at this rate instead of its own (0: its own); a camera-like "
                              "source at any rate (bench/live.py: 30)", "frames/s")
+    skip_late: bool = option(False, "paced: a frame more than a period late is skipped (grabbed, neither "
+                                    "decoded to an image nor estimated) and counted, as a camera drops what "
+                                    "it has no time for; off: every frame is read, late")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -199,11 +202,12 @@ class VideoSource(PoseSource):
     """`video:FILE`: decoded frame by frame; paced at the container's fps unless fast=True."""
     Options = VideoSourceOptions
 
-    def __init__(self, path: str, *, fast: bool = False, pace_fps: float = 0.0, **kw):
+    def __init__(self, path: str, *, fast: bool = False, pace_fps: float = 0.0, skip_late: bool = False, **kw):
         super().__init__(**kw)
         if not (isinstance(pace_fps, (int, float)) and 0.0 <= pace_fps <= 1000.0):
             raise ConfigError(f"pace_fps must be 0 (the file's own rate) or a rate up to 1000, not {pace_fps!r}")
         self.pace_fps = float(pace_fps)
+        self.skip_late = bool(skip_late)
         self.path = Path(path)
         self.fast = bool(fast)
         self.source_id = f"video:{path}"
@@ -257,6 +261,9 @@ class VideoSource(PoseSource):
                         time.sleep(wait / 1e9)
                     elif wait < -period_ns:
                         self.counters["late"] += 1
+                        if self.skip_late:              # catch up: a camera drops what it had no time for
+                            i = self._skip(i, int(-wait // period_ns))
+                            t_ns = round(i * period_ns)
                 t0 = time.monotonic_ns()
                 ok, image = self.cap.read()
                 if not ok:
@@ -273,6 +280,17 @@ class VideoSource(PoseSource):
                 i += 1
         finally:
             self.teardown()
+
+    def _skip(self, i: int, behind: int) -> int:
+        """Grab (no image, no pose) the `behind` frames the schedule has passed; the index to read."""
+        if self.max_frames is not None:
+            behind = min(behind, self.max_frames - 1 - i)
+        for _ in range(max(behind, 0)):
+            if not self.cap.grab():
+                break
+            i += 1
+            self.counters["skipped"] += 1
+        return i
 
     def _skip_unreadable(self, i: int, tries: int = 3):
         """Frame i could not be decoded before the container's end: try the next `tries` frames.

@@ -72,6 +72,21 @@ def test_video_paced_at_another_rate(pose):
         VideoSource(str(TAIJI), pace_fps=-1.0)
 
 
+def test_a_late_paced_video_skips_what_it_had_no_time_for(pose):
+    """skip_late: a source that falls more than a period behind grabs past the frames its
+    schedule has passed (counted as skipped) instead of reading every one late."""
+    class Slow(VideoSource):
+        def estimate(self, image):
+            time.sleep(0.12)                          # pose takes ~3.6 periods at 30 fps
+            return super().estimate(image)
+    src = Slow(str(need(TAIJI)), max_frames=30, estimator=pose, pace_fps=30.0, skip_late=True)
+    src.setup()
+    idx = [f.frame for f in src.frames()]
+    assert idx[0] == 0 and idx[-1] <= 29 and len(idx) < 15
+    assert src.counters["skipped"] == idx[-1] + 1 - len(idx) > 0 and src.counters["late"] > 0
+    assert all(b > a for a, b in zip(idx, idx[1:]))
+
+
 def test_missing_and_corrupt_video_raise_source_error(tmp_path):
     with pytest.raises(SourceError, match="not found"):
         VideoSource.from_spec(str(tmp_path / "nope.mp4"))
