@@ -19,9 +19,10 @@ Per run:
              schedule, give the spread: p99 - p50 of arrival - (first arrival + t))
   CPU        user + system time of the run's processes (supervisor and nodes) from 3 s after
              the start (start-up done) to the source's last frame, as % of two cores
---levers adds a run with two of the issue's levers as configuration: the lite landmark
-model (`--param source.model=lite`; its accuracy cost is not measured here) and the preview
-rendered at 640x360 (`--param web.width=640 --param web.height=360`).
+--levers adds a run with two of the issue's levers: the landmark model `auto` (the lite
+model for a second after the source read a frame late, else full: `--param source.model=auto`;
+docs/speed.md gives lite's difference from full) and the preview rendered at 640x360
+(`--param web.width=640 --param web.height=360`).
 Targets (issue 14): zero drops, latency p99 <= 50 ms, CPU <= 75 % of two cores.
 """
 from __future__ import annotations
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--levers", action="store_true",
-                    help="a third run: the lite landmark model and the preview at 640x360")
+                    help="a third run: model auto (lite while the source runs late) and the preview at 640x360")
     a = ap.parse_args(argv)
     print(f"live bench: hybrik_taiji.mp4 paced at {a.fps:g} fps, {a.frames} frames; load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared: timings are noisy)")
@@ -153,18 +154,22 @@ def main(argv=None) -> int:
                 r["name"] = "web + vmc + mcap" if preview else "vmc + mcap (no preview)"
                 rows.append(r)
             if a.levers:
-                r = one_run(a.fps, a.frames, True, Path(tmp), "lite", (640, 360))
-                r["name"] = "lite, web 640x360 + ..."
+                r = one_run(a.fps, a.frames, True, Path(tmp), "auto", (640, 360))
+                r["name"] = "auto, web 640x360 + ..."
                 rows.append(r)
     print(f"\n{'sinks':24s} {'drops':>5s} {'late':>5s} {'recv':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
           f"{'spread ms':>9s} {'CPU %':>6s}  exit")
     for r in rows:
         print(f"{r['name']:24s} {r['drops']:5d} {r['late']:5d} {r['received']:4d}/{r['frames']:<4d} "
               f"{r['p50']:7.1f} {r['p99']:7.1f} {r['spread_ms']:9.1f} {r['cpu']:6.1f}  {r['exit']}")
-    full = [r for r in rows if r["name"].startswith("web")]    # the default models and size
-    ok = all(r["drops"] == 0 and r["p99"] <= 50 and r["cpu"] <= 75 for r in full)
-    print(f"targets with the preview (0 drops, p99 <= 50 ms, CPU <= 75 % of {CORES} cores): "
-          f"{'met' if ok else 'MISSED'}")
+    ok = True
+    for r in rows:
+        if "web" not in r["name"]:
+            continue
+        met = r["drops"] == 0 and r["p99"] <= 50 and r["cpu"] <= 75
+        ok &= met or r["name"].startswith("auto")            # the default graph decides the exit status
+        print(f"targets for {r['name']!r} (0 drops, p99 <= 50 ms, CPU <= 75 % of {CORES} cores): "
+              f"{'met' if met else 'MISSED'}")
     return 0 if ok else 1
 
 

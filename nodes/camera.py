@@ -51,7 +51,8 @@ def load_intrinsics(path: str | Path, width: int, height: int) -> Camera:
 
 @dataclass(frozen=True, kw_only=True)
 class PoseOptions:
-    model: str = option("full", "BlazePose landmark model: full, or lite (faster, less accurate)")
+    model: str = option("full", "BlazePose landmark model: full, lite (faster, less accurate), or auto "
+                                "(a paced video: lite for a second after a frame it read late, else full)")
     threads: int = option(1, "onnxruntime threads for pose (1: predictable latency on 2 cores)")
     max_frames: int | None = option(None, "stop after this many frames (none: to the end)", "frames")
     person: int = option(0, "which person is the performer at the start: 0 the most prominent "
@@ -247,6 +248,7 @@ class VideoSource(PoseSource):
         period_ns = 1e9 / self.fps
         start = time.monotonic_ns()
         i = 0
+        light_until = -1
         late_ns = getattr(self, "start_at_ns", 0)     # a live restart: resume at the present
         if late_ns and not self.fast:
             i = round(late_ns / period_ns)
@@ -261,6 +263,7 @@ class VideoSource(PoseSource):
                         time.sleep(wait / 1e9)
                     elif wait < -period_ns:
                         self.counters["late"] += 1
+                        light_until = i + round(self.fps)     # model auto: lite for the next second
                         if self.skip_late:              # catch up: a camera drops what it had no time for
                             i = self._skip(i, int(-wait // period_ns))
                             t_ns = round(i * period_ns)
@@ -275,6 +278,10 @@ class VideoSource(PoseSource):
                     i, image = got
                     t_ns = round(i * period_ns)
                 decode_ms = (time.monotonic_ns() - t0) / 1e6
+                if getattr(self.pose, "landmark_lite", None) is not None:
+                    self.pose.light = i < light_until
+                    if self.pose.light:
+                        self.counters["lite_frames"] += 1
                 res = self.estimate(image)
                 yield self.make_frame(i, t_ns, res, t0, decode_ms, capture_seq=i)
                 i += 1

@@ -113,7 +113,8 @@ class BlazePose:
     their predicted root; not found: no person, state "lost"; back within max_lost_s: the
     same track id ("reacquired"); after that the next person found is a new performer.
 
-    model          full (default) | lite | heavy (if converted): accuracy vs speed
+    model          full (default) | lite | heavy (if converted): accuracy vs speed; auto: full,
+                   lite while `light` is set (the video source sets it while it runs late)
     min_detection  detector score to accept a person (MediaPipe: 0.5)
     min_presence   pose flag below which tracking is lost and the detector runs again (0.5)
     refine         heatmap refinement of x, y (MediaPipe: kernel 7, min confidence 0.5)
@@ -123,9 +124,12 @@ class BlazePose:
                  min_presence: float = 0.5, refine: bool = True, nms_iou: float = 0.3,
                  person: int = 0, max_speed: float = 6.0, max_lost_s: float = 1.0, fps: float = 30.0,
                  models_dir: Path = MODELS):
-        if model not in LANDMARK_MODELS:
-            raise SourceError(f"unknown pose model {model!r}; choose from {', '.join(LANDMARK_MODELS)}")
-        self.landmark = _session(Path(models_dir) / LANDMARK_MODELS[model], threads)
+        if model not in LANDMARK_MODELS and model != "auto":
+            raise SourceError(f"unknown pose model {model!r}; choose from {', '.join(LANDMARK_MODELS)}, auto")
+        # auto: full, and lite while `light` is set (a paced source that runs late sets it)
+        self.landmark = _session(Path(models_dir) / LANDMARK_MODELS["full" if model == "auto" else model], threads)
+        self.landmark_lite = _session(Path(models_dir) / LANDMARK_MODELS["lite"], threads) if model == "auto" else None
+        self.light = False
         self.detector = _session(Path(models_dir) / DETECTOR_MODEL, threads)
         self._lm_outputs = [o.name for o in self.landmark.get_outputs()]
         self.anchors = ssd_anchors()
@@ -205,7 +209,8 @@ class BlazePose:
         """The landmark model on one ROI -> (result, next frame's ROI), or None (no pose flag)."""
         x, a = self.crop(image, roi)
         ti = time.perf_counter()
-        out = dict(zip(self._lm_outputs, self.landmark.run(self._lm_outputs, {"input_1": x})))
+        sess = self.landmark_lite if self.light and self.landmark_lite is not None else self.landmark
+        out = dict(zip(self._lm_outputs, sess.run(self._lm_outputs, {"input_1": x})))
         tm["inference"] = tm.get("inference", 0.0) + (time.perf_counter() - ti) * 1e3
         if float(out["Identity_1"].ravel()[0]) < self.min_presence:
             return None

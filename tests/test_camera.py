@@ -87,6 +87,30 @@ def test_a_late_paced_video_skips_what_it_had_no_time_for(pose):
     assert all(b > a for a, b in zip(idx, idx[1:]))
 
 
+def test_model_auto_runs_lite_for_a_second_after_a_late_frame():
+    """model auto: full on time; once the paced source reads a frame late, the lite landmark
+    model for the next second (counted as lite_frames); `light` picks the lite session."""
+    auto = BlazePose("auto")
+    class Slow(VideoSource):
+        def estimate(self, image):
+            if self.counters["frames"] == 2:
+                time.sleep(0.1)                       # one slow frame: the next one is late
+            return super().estimate(image)
+    src = Slow(str(need(TAIJI)), max_frames=8, estimator=auto, pace_fps=30.0)
+    src.setup()
+    frames = list(src.frames())
+    assert src.counters["late"] >= 1 and 1 <= src.counters["lite_frames"] <= 5
+    image = cv2.VideoCapture(str(TAIJI)).read()[1]
+    cam = frames[0].camera
+    auto.reset()
+    auto.light = False
+    full = auto(image, cam).keypoints2d
+    auto.reset()
+    auto.light = True
+    lite = auto(image, cam).keypoints2d
+    assert not np.array_equal(full, lite) and np.abs(full[:, :2] - lite[:, :2]).mean() < 30
+
+
 def test_missing_and_corrupt_video_raise_source_error(tmp_path):
     with pytest.raises(SourceError, match="not found"):
         VideoSource.from_spec(str(tmp_path / "nope.mp4"))
