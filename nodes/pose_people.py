@@ -13,7 +13,8 @@ Per frame (docs/people.md):
              over someone already found (its centre inside their box) is skipped, the others
              get a landmark run each, best score first, at most (free slots + 1)
   duplicates two results whose boxes overlap by IoU > 0.5, or whose roots are within a quarter
-             body size, are one person (two regions on the same body): the older track's is kept
+             body size, are one person (two regions on the same body): the first is kept
+             (regions in slot order, then detections)
   identity   the Tracker gates and assigns every result (no jump faster than a person), the
              Crowd keeps the chosen tracks in their slots and fills free ones by prominence
 So with N people in view and all found, the cost is N landmark runs a frame and no detector.
@@ -113,8 +114,9 @@ class MultiPose:
         return out, tm, detected
 
     def _unique(self, found: list) -> list:
-        """Drop results that are an earlier (older region's) one again: boxes overlapping by
-        IoU > 0.5, or roots within a quarter of the earlier one's body size."""
+        """Drop results that are an earlier one again (regions in slot order come before
+        detections): boxes overlapping by IoU > 0.5, or roots within a quarter of the earlier
+        one's body size."""
         keep: list = []
         for item in found:
             kp = item[0].keypoints2d
