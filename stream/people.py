@@ -149,6 +149,7 @@ class PerTrack:
         self._ended: collections.Counter = collections.Counter()
         self.pending: dict[int, _Pending] = {}
         self.last_out: dict[int, int] = {}      # track -> highest frame index it emitted
+        self._spare = None                      # a stage instance set up before the first person
 
     # --- the node interface -----------------------------------------------------------
     @property
@@ -173,7 +174,11 @@ class PerTrack:
         self._own = collections.Counter(value)
 
     def setup(self) -> None:
-        pass                                    # instances are set up as their tracks appear
+        """Instances are made as their tracks appear; a stage's first one now, before the
+        stream, so the first person does not wait for it (the contact model's session: about
+        85 ms for the first of a process, 9 ms after)."""
+        if not self.sink:
+            self._spare = self._build(-1, 0)
 
     def reject(self, where: str, why: str) -> None:
         self._own["rejected"] += 1
@@ -206,6 +211,9 @@ class PerTrack:
             node.reset()
 
     def teardown(self) -> None:
+        if self._spare is not None:
+            self._spare.teardown()
+            self._spare = None
         for t in list(self.nodes):
             node = self.nodes.pop(t)
             try:
@@ -219,14 +227,18 @@ class PerTrack:
 
     # --- inside -------------------------------------------------------------------------
     def _start(self, track: int, slot: int):
+        node, self._spare = (self._spare, None) if self._spare is not None else (self._build(track, slot), None)
+        self.nodes[track] = node
+        self._own["tracks"] += 1
+        return node
+
+    def _build(self, track: int, slot: int):
         node = self.make(track, slot)
         node.name = self.name
         node.restart_count = self.restart_count
         if hasattr(node, "frames"):
             raise TypeError("PerTrack wraps stages and sinks, not sources")
         node.setup()
-        self.nodes[track] = node
-        self._own["tracks"] += 1
         return node
 
     def _end(self, track: int) -> None:

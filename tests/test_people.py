@@ -61,12 +61,14 @@ def test_per_track_keeps_one_node_per_track_and_merges_in_order():
         return Delay(2 if track == 1 else 0)                 # track 1 lags two frames
 
     pt = PerTrack(make)
+    pt.setup()                                               # one instance ready before the first person
+    assert made == [(-1, 0)] and pt.counters["tracks"] == 0
     out = []
     for i in range(6):
         people = [_person(i, 0, 0, 500)] + ([_person(i, 1, 1, 900)] if i < 4 else [])
         out += pt.process(pack(Frame(i, i), people))
     out += pt.flush()
-    assert made == [(0, 0), (1, 1)]
+    assert made == [(-1, 0), (1, 1)]                         # track 0 took the one made at set-up
     assert [f.frame for f in out] == list(range(6))           # in order, each once
     assert [f.meta["tracks"] for f in out] == [[0, 1]] * 4 + [[0], [0]]
     # each person's frames came from its own instance
