@@ -261,6 +261,23 @@ def people_section(pose: BlazePose, frames: int, people: int, model: str) -> Non
                       f"(load {load:.1f}): camera-to-output {sink['fps']} frames/s at the sink, {sink['in']} "
                       f"frames out, {r.total('drops')} dropped; pose {r.nodes['source']['fps']} frames/s, "
                       f"recon proc p50 {recon['proc'][0]:.1f} ms{ok}")
+                if fast:
+                    print("  " + cpu_bound(r, sink["in"]))
+
+
+def cpu_bound(r, frames: int, cores: int = 2) -> str:
+    """What the run's CPU time allows on `cores` free cores: each node's thread CPU time a
+    frame (less disturbed by other jobs than wall time), bounded by the busiest process (one
+    core each at most) and by their sum over the cores. An estimate from measured CPU time,
+    not a wall-clock result: it leaves out what the threads outside the nodes' own (decoder
+    threads, ZeroMQ's I/O) and the operating system spend."""
+    ms = {n: 1e3 * s["cpu_s"] / max(frames, 1) for n, s in r.nodes.items() if s.get("cpu_s") is not None}
+    if not ms:
+        return "CPU time: not reported"
+    top = max(ms, key=ms.get)
+    bound = min(1e3 / ms[top], cores * 1e3 / sum(ms.values()))
+    return (f"CPU ms a frame: {', '.join(f'{n} {v:.1f}' for n, v in ms.items())}; sum {sum(ms.values()):.1f}, "
+            f"busiest {top}: on {cores} free cores at most {bound:.0f} frames/s (estimate from CPU time)")
 
 
 if __name__ == "__main__":
