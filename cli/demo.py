@@ -29,6 +29,10 @@ def configure(parser) -> None:
     parser.add_argument("--mode", choices=graphs.MODES, default="processes", help="runtime mode")
     from planted.cli.run import add_camera_options
     add_camera_options(parser)
+    from planted.cli.run import _number
+    from planted.stream.people import MAX_PEOPLE
+    parser.add_argument("--people", type=_number(1, MAX_PEOPLE, int), default=1, metavar="N",
+                        help="capture up to N people (docs/people.md): a BVH per track, a summary per track")
     parser.add_argument("--quality", choices=tuple(QUALITY), default="live",
                         help="live (no look-ahead) or replay (the centred contact model and a 12-frame "
                              "look-ahead: less skate and joint error; docs/recon.md)")
@@ -61,7 +65,7 @@ def run(args) -> int:
         from planted.cli.run import camera_params
         for node, p in camera_params(args.camera, args.camera_floor, "planted.nodes.camera:VideoSource").items():
             params.setdefault(node, {}).update(p)
-    g = graphs.standard_graph(f"video:{video}", sinks, params)
+    g = graphs.standard_graph(f"video:{video}", sinks, params, people=args.people)
     print(f"demo: {video.name}, {total} frames -> {', '.join(s.partition(':')[0] for s in sinks[:-1])} "
           f"in {out}/ ({args.mode} mode, lossless, {args.quality} quality)", file=sys.stderr, flush=True)
     stop = threading.Event()
@@ -70,13 +74,23 @@ def run(args) -> int:
         result = run_graph(g, args.mode, True, None, stop)
     elapsed_s = time.monotonic() - t0
     print(result.table(), file=sys.stderr, flush=True)
+    if args.people > 1:
+        from planted.stream.take_stats import read_jsonl, tracks_in
+        n = len({r["frame"] for r in read_jsonl(files["jsonl"])[1]})
+        print(f"frames: {n}, speed: {n / elapsed_s:.1f} frames/s end to end ({elapsed_s:.1f} s including start-up)")
+        for t in tracks_in(files["jsonl"]):
+            lines = [x for x in summary(files["jsonl"], elapsed_s, t).splitlines() if not x.startswith("speed:")]
+            print(f"track {t}: " + "\n  ".join(lines))
+        made = sorted(out.glob("motion.track*.bvh"))
+        print("outputs: " + ", ".join(str(p) for p in [*files.values(), *made] if p.exists()))
+        return result.exit_code
     print(summary(files["jsonl"], elapsed_s))
     print("outputs: " + ", ".join(str(p) for p in files.values() if p.exists()))
     return result.exit_code
 
 
-def summary(jsonl: Path, elapsed_s: float) -> str:
-    fig = take_figures(jsonl)
+def summary(jsonl: Path, elapsed_s: float, track: int | None = None) -> str:
+    fig = take_figures(jsonl, track)
     n, fps = fig.frames, fig.fps
     person = f"{fig.person_share:.0%}" if fig.person_share is not None else "-"
     lines = [f"frames: {n} ({n / fps:.1f} s of video at {fps:.2f} fps), person found in {person}",

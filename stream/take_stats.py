@@ -50,8 +50,20 @@ def _none_if_nan(x: float) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
-def take_figures(jsonl: Path) -> TakeFigures:
+def tracks_in(jsonl: Path) -> list[int]:
+    """The track ids of a file written with --people N (one line per person per frame), in
+    order of appearance; [] for a one-person file."""
+    _, rows = read_jsonl(jsonl)
+    seen = dict.fromkeys(r["meta"]["track"] for r in rows
+                         if "slot" in r.get("meta", {}) and "track" in r["meta"])
+    return list(seen)
+
+
+def take_figures(jsonl: Path, track: int | None = None) -> TakeFigures:
+    """track -- of a --people file, that person's lines alone (the frames they were captured in)."""
     header, rows = read_jsonl(jsonl)
+    if track is not None:
+        rows = [r for r in rows if r.get("meta", {}).get("track") == track]
     n = len(rows)
     fig = TakeFigures(frames=n, fps=float(header.get("fps") or 30.0))
     if not n:

@@ -179,6 +179,9 @@ def test_two_people_end_to_end_through_every_sink(tmp_path):
     roots = {t: np.array([x["root"][:3] for x in lines if x["meta"]["track"] == t]) for t in tracks}
     dx = sorted(np.sign(r[-1, 0] - r[0, 0]) for r in roots.values())
     assert dx == [-1, 1], {t: r[[0, -1], 0] for t, r in roots.items()}
+    from planted.stream.take_stats import take_figures, tracks_in
+    assert sorted(tracks_in(out / "f.jsonl")) == sorted(tracks)             # planted demo --people: per track
+    assert [take_figures(out / "f.jsonl", t).frames for t in tracks] == [n, n]
     msgs = [m for m in read_recording(out / "s.mcap")]
     assert len(msgs) == 2 * n
     for t in tracks:
