@@ -377,3 +377,10 @@ def test_a_graph_file_with_several_people_needs_per_track_stages(tmp_path):
         graphs.from_dict({"nodes": nodes})
     nodes["cleanup"]["per_track"] = True
     graphs.from_dict({"nodes": nodes})                          # the JSON-lines sink takes people itself
+
+
+def test_the_example_people_graph_loads():
+    from pathlib import Path
+    g = graphs.load(Path(__file__).resolve().parents[1] / "graphs" / "people.toml")
+    assert g.nodes["source"].params["people"] == 2
+    assert [n for n, s in g.nodes.items() if s.per_track] == ["cleanup", "contacts", "recon", "bvh"]
