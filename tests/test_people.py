@@ -61,12 +61,14 @@ def test_per_track_keeps_one_node_per_track_and_merges_in_order():
         return Delay(2 if track == 1 else 0)                 # track 1 lags two frames
 
     pt = PerTrack(make)
+    pt.setup()                                               # one instance ready before the first person
+    assert made == [(-1, 0)] and pt.counters["tracks"] == 0
     out = []
     for i in range(6):
         people = [_person(i, 0, 0, 500)] + ([_person(i, 1, 1, 900)] if i < 4 else [])
         out += pt.process(pack(Frame(i, i), people))
     out += pt.flush()
-    assert made == [(0, 0), (1, 1)]
+    assert made == [(-1, 0), (1, 1)]                         # track 0 took the one made at set-up
     assert [f.frame for f in out] == list(range(6))           # in order, each once
     assert [f.meta["tracks"] for f in out] == [[0, 1]] * 4 + [[0], [0]]
     # each person's frames came from its own instance
@@ -177,6 +179,9 @@ def test_two_people_end_to_end_through_every_sink(tmp_path):
     roots = {t: np.array([x["root"][:3] for x in lines if x["meta"]["track"] == t]) for t in tracks}
     dx = sorted(np.sign(r[-1, 0] - r[0, 0]) for r in roots.values())
     assert dx == [-1, 1], {t: r[[0, -1], 0] for t, r in roots.items()}
+    from planted.stream.take_stats import take_figures, tracks_in
+    assert sorted(tracks_in(out / "f.jsonl")) == sorted(tracks)             # planted demo --people: per track
+    assert [take_figures(out / "f.jsonl", t).frames for t in tracks] == [n, n]
     msgs = [m for m in read_recording(out / "s.mcap")]
     assert len(msgs) == 2 * n
     for t in tracks:
@@ -372,3 +377,10 @@ def test_a_graph_file_with_several_people_needs_per_track_stages(tmp_path):
         graphs.from_dict({"nodes": nodes})
     nodes["cleanup"]["per_track"] = True
     graphs.from_dict({"nodes": nodes})                          # the JSON-lines sink takes people itself
+
+
+def test_the_example_people_graph_loads():
+    from pathlib import Path
+    g = graphs.load(Path(__file__).resolve().parents[1] / "graphs" / "people.toml")
+    assert g.nodes["source"].params["people"] == 2
+    assert [n for n, s in g.nodes.items() if s.per_track] == ["cleanup", "contacts", "recon", "bvh"]
