@@ -51,6 +51,7 @@ NV = 3 * J                      # variables per frame
 BAND = 2 * NV                   # acceleration couples (t, joint, axis) and (t + 2, joint, axis)
 FOOT = FOOT_POINT_INDEX         # (4,) LBigToe, LHeel, RBigToe, RHeel
 PEN_JOINTS = np.array(sorted(set(FOOT) | {INDEX["LSmallToe"], INDEX["RSmallToe"]}))
+TIE_GATE_M = 0.08              # the root-foot tie only where the 3D foot agrees with the window's
 _BONE_CHILD = sk.BONES
 _BONE_PARENT = sk.PARENTS[sk.BONES]
 _I3 = np.eye(3)
@@ -81,8 +82,9 @@ class Weights:
     w_zv          -- zero-velocity weight (paper: 0.5)
     sigma_tie_m   -- over a locked step, the root's displacement against the change of the observed
                      root-to-foot vector (the body's depth tied to the planted foot; 0: off; Huber).
-                     Synthetic novel / test two-stage PA-MPJPE 43.2 / 43.3 -> 42.7 / 42.8 mm,
-                     skate 2.90 / 3.27 -> 2.78 / 3.26 (docs/recon.md)
+                     Only where the 3D foot is within TIE_GATE_M of the window's. After the
+                     merge with torso / feet: novel / test two-stage PA-MPJPE 43.6 / 43.3 ->
+                     43.3 / 42.8 mm, skate 4.07 / 2.60 -> 3.73 / 2.49 (docs/recon.md)
     sigma_pen_m   -- no foot point below the floor
     sigma_bend    -- the torso's bending prior, radians per joint: the change of direction at
                      Spine and at Chest along MidHip-Spine-Chest-Neck (an elastic rod's
@@ -386,6 +388,10 @@ def _contact_terms(x: np.ndarray, pb: Problem) -> list[Term]:
         t = t + 1
         k = FOOT[f]
         ok = pb.mask3d[t, k] & pb.mask3d[t - 1, k] & pb.mask3d[t, root] & pb.mask3d[t - 1, root]
+        # Only where the 3D foot is the window's foot: a mislabelled or lost 3D foot (the real
+        # take's cam02, mirrored frames) would carry the body with another foot's swing.
+        seen = (pb.obs3d_m[t - 1, k] - pb.obs3d_m[t - 1, root]) - (x[t - 1, k] - x[t - 1, root])
+        ok &= np.linalg.norm(seen, axis=-1) < TIE_GATE_M
         t, f, k = t[ok], f[ok], k[ok]
         if len(t):
             rt = np.full(len(t), root)

@@ -119,3 +119,9 @@ def test_a_planted_foot_carries_the_body_by_the_observed_root_to_foot_vector():
         moved[tie] = xs[1, sk.ROOT, 2] - x0[1, sk.ROOT, 2]
     assert abs(moved[0.01] + 0.04) < 0.002                  # measured 1.4 mm off
     assert abs(moved[0.0] + 0.04) > 0.004                   # without it 6 mm (the legs carry it weakly)
+    # A 3D foot that is not the window's foot (here 20 cm off: mislabelled) carries nothing.
+    far = obs.copy()
+    far[:, S.FOOT] += [0.2, 0.0, 0.0]
+    xs, _ = S.solve(x0, dataclasses.replace(pb, obs3d_m=far), 2, 5, free_from=1)
+    off = dataclasses.replace(pb, obs3d_m=far, weights=dataclasses.replace(pb.weights, sigma_tie_m=0.0))
+    assert np.allclose(xs, S.solve(x0, off, 2, 5, free_from=1)[0])
