@@ -32,6 +32,7 @@ from planted.stream.errors import BadMessage, ConfigError, SourceError
 from planted.stream.layout import FOOT_POINTS, LAYOUTS, to_body25
 from planted.stream.messages import DTYPES, INT64, MAX_ARRAYS, Camera, Frame, make_camera, validate
 from planted.stream.options import REQUIRED, RunOptions, option
+from planted.stream.people import MAX_PEOPLE, by_frame, recorded, replay_people_option
 from planted.stream.recording import paced
 
 log = logging.getLogger("planted")
@@ -257,6 +258,7 @@ class JsonlSourceOptions:
     path: str = option(REQUIRED, "the .jsonl file (jsonl:FILE)")
     fps: float | None = option(None, 'frame rate when lines have no "t" and the header no fps '
                                      '(default: the run\'s --fps)', "frames/s")
+    people: int = replay_people_option()
 
 
 @dataclass(frozen=True)
@@ -268,15 +270,19 @@ class JsonlSinkOptions:
 
 class JsonlSource(Source):
     """path -- the .jsonl file; fps -- used when lines have no "t" and the header no fps;
-    fast -- no pacing (lossless replay)."""
+    people -- for a file written with --people N: lines of one frame index are that frame's
+    people; 1 keeps the first (lowest slot), N > 1 makes a people frame (stream/people.py) of
+    up to N; fast -- no pacing (lossless replay)."""
     Options = JsonlSourceOptions
     emits = None                     # whatever the file holds
 
-    def __init__(self, path: str, fps: float | None = None, fast: bool = False):
+    def __init__(self, path: str, fps: float | None = None, people: int = 1, fast: bool = False):
         super().__init__()
         if fps is not None and (why := check_fps(fps)) is not None:
             raise ConfigError(f"jsonl: {why}")
-        self.path, self.fps, self.fast = Path(path), fps, bool(fast)
+        if type(people) is not int or not 1 <= people <= MAX_PEOPLE:
+            raise ConfigError(f"jsonl: people must be an integer in [1, {MAX_PEOPLE}], not {people!r}")
+        self.path, self.fps, self.fast, self.people = Path(path), fps, bool(fast), people
 
     @classmethod
     def from_spec(cls, arg: str, run: RunOptions = RunOptions(), **params) -> "JsonlSource":
@@ -302,7 +308,8 @@ class JsonlSource(Source):
             fh = open(self.path, "rb")
         except OSError as e:
             raise SourceError(f"jsonl: cannot open {self.path}: {e.strerror}") from None
-        return paced(self._read(fh), self.fast, start_ns=getattr(self, "start_at_ns", 0))
+        return paced(by_frame(self._read(fh), self.people, self.counters), self.fast,
+                     start_ns=getattr(self, "start_at_ns", 0))
 
     def _read(self, fh) -> Iterator[Frame]:
         source = f"jsonl:{self.path}"
@@ -389,6 +396,7 @@ class JsonlSink(FileSink):
 
     Restarted by the supervisor (restart_count > 0), it appends to what the crashed
     incarnation wrote, after cutting a half-written last line: no second header, nothing lost."""
+    takes_people = True             # writes a people frame itself (stream/people.py)
     kind = "jsonl"
     Options = JsonlSinkOptions
     emits = ()
@@ -455,7 +463,8 @@ class JsonlSink(FileSink):
     def write(self, frame: Frame) -> None:
         self._open()
         try:
-            line = frame_line(frame)
+            # several people (stream/people.py): one line per person, each with its meta.track
+            line = "\n".join(frame_line(p) for p in recorded(frame))
         except (TypeError, ValueError) as e:        # meta that JSON cannot hold
             self.reject(f"{self.path} #{frame.frame}", f"not written: {e}")
             return

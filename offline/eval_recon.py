@@ -538,12 +538,33 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replay", action="store_true",
                    help="also the replay quality mode (centred contact model, look-ahead)")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
-                   help="a ReconNode option for every reconstruction method (the A/B of one option), e.g. foot_lift=false")
+                   help="a ReconNode option for every reconstruction run (repeatable), e.g. sigma_tie_m=0: "
+                        "an A/B is this command with and without it")
     p.add_argument("--contact-model", action="append", default=[], metavar="VARIANT=FILE",
                    help="another ONNX contact model, e.g. causal=data-cache/models/x.onnx")
     p.add_argument("--real", action="store_true", help="also the real OpenPose sequences (image foot speed)")
     p.add_argument("--videos", action="store_true",
                    help="also the real videos (BlazePose; keypoints cached under data-cache/recon-video)")
+
+
+def _recon_params(items: list[str]) -> dict:
+    """["sigma_tie_m=0", "stage2=false"] -> ReconNode keyword arguments (names checked)."""
+    import ast
+    import dataclasses
+    from planted.nodes.recon import ReconNode
+    from planted.stream.errors import ConfigError
+    names = {f.name for f in dataclasses.fields(ReconNode.Options)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            raise ConfigError(f"eval recon: --param {item!r}: want KEY=VALUE with KEY a recon option")
+        low = value.lower()
+        try:
+            out[key] = {"true": True, "false": False}[low] if low in ("true", "false") else ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def run(args) -> int:
@@ -552,14 +573,8 @@ def run(args) -> int:
     params = {"lag": args.lag}
     if args.window:
         params["window"] = args.window
+    params.update(_recon_params(args.param))
     from planted.stream.errors import ConfigError
-    for kv in getattr(args, "param", None) or []:
-        key, sep, value = kv.partition("=")
-        if not sep:
-            raise ConfigError(f"eval recon: --param {kv!r}: give KEY=VALUE")
-        low = value.lower()
-        params[key.strip()] = (True if low == "true" else False if low == "false" else
-                               float(value) if value.replace(".", "", 1).lstrip("-").isdigit() else value)
     for kv in getattr(args, "contact_model", None) or []:
         variant, sep, path = kv.partition("=")
         if variant not in ("causal", "centred") or not sep:

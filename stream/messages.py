@@ -40,7 +40,7 @@ from .layout import K25, LAYOUTS
 
 SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024     # the runtime also sets ZMQ_MAXMSGSIZE to this
-MAX_ARRAYS = 32
+MAX_ARRAYS = 256             # a people frame holds about 8 per person (stream/people.py)
 MAX_HOPS = 256
 MAX_NAME = 1024               # characters of a source id, a hop's node name
 MAX_META_DEPTH = 8
@@ -67,7 +67,7 @@ LIMITS = {"keypoints2d": 1e6, "keypoints3d": 1e4, "joints": 1e4, "root": 1e4, "r
           "contacts": 1.0}
 # meta keys that nodes read, and the type each must have
 META_TYPES = {"lag_frames": int, "topic": str, "keypoints3d_depth": bool, "joint_names": list,
-              "tracking": str, "track": int}
+              "tracking": str, "track": int, "tracks": list, "persons": list}
 # the performer's tracking state per frame (nodes/tracking.py STATES; the VMC tracking status)
 TRACKING_STATES = ("none", "new", "tracked", "lost", "reacquired")
 
@@ -200,6 +200,22 @@ def check_meta(meta) -> str | None:
         names = meta.get("joint_names", ())
         if not all(type(n) is str for n in names):
             return "meta joint_names holds a non-string"
+        if "tracks" in meta:                 # a people frame (stream/people.py)
+            return _check_people(meta["tracks"], meta.get("persons", ()))
+    return None
+
+
+def _check_people(tracks, persons) -> str | None:
+    """Why a people frame's meta is bad: track ids, and one meta map per person, each as
+    check_meta wants it (the per-track nodes read them)."""
+    if not all(type(t) is int and -1 <= t < 2**31 for t in tracks):
+        return "meta tracks holds something that is not a track id in [-1, 2^31)"
+    if len(persons) != len(tracks) or not all(type(p) is dict and "tracks" not in p for p in persons):
+        return "meta persons is not one map per entry of meta tracks"
+    for i, p in enumerate(persons):
+        why = check_meta(p)
+        if why is not None:
+            return f"meta persons[{i}]: {why[5:]}"
     return None
 
 
@@ -318,9 +334,10 @@ def validate(f: Frame, where: str = "frame") -> Frame:
         dtname = _dtname(a.dtype)
         if dtname not in DTYPES:
             raise BadMessage(w, f"{name} has dtype {dtname}")
-        if name in FIXED:
-            shape, dtype = FIXED[name]
-            if name.startswith("keypoints"):
+        fixed = _fixed(name)
+        if fixed is not None:
+            shape, dtype = FIXED[fixed]
+            if fixed.startswith("keypoints"):
                 shape = (k, 3)
             ok = a.ndim == len(shape) and all(s is None or s == n for s, n in zip(shape, a.shape))
             if not ok or dtname != dtype:
@@ -328,13 +345,27 @@ def validate(f: Frame, where: str = "frame") -> Frame:
                 raise BadMessage(w, f"{name} is {a.dtype.name}{list(a.shape)}, want {dtype}[{want}]")
         if a.dtype.kind == "f":
             _check_floats(name, a, w)
-    kp2 = f.arrays.get("keypoints2d")
-    if kp2 is not None and not _conf_ok(kp2[:, 2]):      # NaN was refused above
-        raise BadMessage(w, "keypoints2d confidence outside [0, 1]")
+    for name in _kp2_names(f.arrays):
+        if not _conf_ok(f.arrays[name][:, 2]):           # NaN was refused above
+            raise BadMessage(w, f"{name} confidence outside [0, 1]")
     return f
 
 
 _MAX, _MIN = np.maximum.reduce, np.minimum.reduce
+
+
+def _fixed(name: str) -> str | None:
+    """The fixed name whose rules an array follows: its own, or NAME for a people frame's
+    NAME.I (stream/people.py); None for a free array."""
+    if name in FIXED:
+        return name
+    base, dot, slot = name.rpartition(".")
+    return base if dot and base in FIXED and slot.isdigit() else None
+
+
+def _kp2_names(arrays: dict) -> list:
+    """keypoints2d, and a people frame's keypoints2d.I."""
+    return [n for n in arrays if n == "keypoints2d" or n.startswith("keypoints2d.") and _fixed(n)]
 
 
 def _check_floats(name: str, a: np.ndarray, where: str) -> None:
@@ -342,6 +373,8 @@ def _check_floats(name: str, a: np.ndarray, where: str) -> None:
     For those a max and a min do both: NaN propagates through them and fails the bound
     (keypoints2d's confidence column, in [0, 1], is within its bound too)."""
     lim = LIMITS.get(name)
+    if lim is None and "." in name:                      # a people frame's NAME.I
+        lim = LIMITS.get(_fixed(name) or "")
     if lim is None:
         if not _finite(a):
             raise BadMessage(where, f"{name} holds NaN or inf")
@@ -406,7 +439,7 @@ class _Plan:
         self.layout, self.specs = layout, [[n, d, list(sh)] for n, d, sh in specs]
         self.arrays = [(n, _wire_dtype(d), math.prod(sh) * _wire_dtype(d).itemsize, d) for n, d, sh in specs]
         self.floats = [n for n, a in f.arrays.items() if a.dtype.kind == "f"]    # validate's order
-        self.kp2 = "keypoints2d" in f.arrays
+        self.kp2 = _kp2_names(f.arrays)
 
 
 _GOOD_CAM: list = [None]   # the last camera that passed check_camera (msgpack gives a list)
@@ -497,8 +530,9 @@ def decode(parts: list, where: str = "message", max_bytes: int = MAX_MESSAGE_BYT
         return f
     for name in plan.floats:
         _check_floats(name, arrays[name], f"{where} #{f.frame}")
-    if plan.kp2 and not _conf_ok(arrays["keypoints2d"][:, 2]):
-        raise BadMessage(f"{where} #{f.frame}", "keypoints2d confidence outside [0, 1]")
+    for name in plan.kp2:
+        if not _conf_ok(arrays[name][:, 2]):
+            raise BadMessage(f"{where} #{f.frame}", f"{name} confidence outside [0, 1]")
     return f
 
 
