@@ -128,7 +128,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  relock_frames: int = 6, lock_wait: int = 0, lock_speed_m: float = 0.0,
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
-                 foot_lift: bool = True, lock_onset: bool = True,
+                 foot_lift: bool = True, lock_onset: bool = False, onset_radius_m: float = 0.05,
                  **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
@@ -162,7 +162,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.weights = S.Weights(w_zv=float(w_zv), **wparams)
         self.floor = FloorEstimate(camera_height_m, camera_pitch_deg)
         self.lift = FootLift() if foot_lift else None
-        self.lock_onset = bool(lock_onset)
+        self.lock_onset, self.onset_radius_m = bool(lock_onset), float(onset_radius_m)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
         self.last_track = -1
@@ -193,8 +193,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         lock = np.array([r.lock for r in rows])
         zv = np.zeros((W, 4))
         zv[1:] = np.minimum(lock[1:], lock[:-1])
-        if self.lock_onset:                         # a lock's first frame is held to the frame before
-            zv[1:] = np.where((lock[:-1] == 0) & (lock[1:] > 0), lock[1:], zv[1:])
+        if self.lock_onset and cam is not None and W > 1:
+            zv[1:] = np.where(self._late_onset(lock, cam), lock[1:], zv[1:])
         trusted = self.floor.source in ("options", "depth") or self.floor_terms == "on"
         use_floor = (self.floor.known and self.foot_lock != "never" and self.floor_terms != "off"
                      and (trusted or self.foot_lock == "ground"))
@@ -209,6 +209,23 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             floor=lock * use_floor,         # never / ground: every lock is 0, so are these
             plane=self.floor.plane, penetration=use_floor, zv_image=self.zv_image,
             weights=self.weights)
+
+    def _late_onset(self, lock: np.ndarray, cam) -> np.ndarray:
+        """(W - 1, 4) bool: a lock starts at t while its foot point's detection hardly moved
+        since t - 1 (under `onset_radius_m` at its depth): the foot was down already, the
+        contact model saw it a frame late (a dash's 2-frame stance found on its 2nd frame),
+        so frame t is held to t - 1 too. A foot still coming down (its lock on time) moves
+        more and keeps the plain rule, or it would be held where it was in the air."""
+        rows = self.rows
+        start = (lock[:-1] == 0) & (lock[1:] > 0)
+        if not start.any():
+            return start
+        fx, fy = cam[0], cam[1]
+        uv = np.array([r.uv[FOOT_POINT_INDEX] for r in rows])                # (W, 4, 2)
+        seen = np.array([r.conf[FOOT_POINT_INDEX] > 0 for r in rows])       # (W, 4)
+        z = np.maximum(self.x[:, FOOT_POINT_INDEX, 2], 0.1)                   # (W, 4)
+        d = np.hypot((uv[1:, :, 0] - uv[:-1, :, 0]) / fx, (uv[1:, :, 1] - uv[:-1, :, 1]) / fy) * z[1:]
+        return start & seen[1:] & seen[:-1] & (d < self.onset_radius_m)
 
     def _project(self, x: np.ndarray, start: int = 0) -> np.ndarray:
         """(W, J, 3) -> the nearest pose the skeleton can take (FK of the IK, same frame)."""

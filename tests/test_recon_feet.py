@@ -147,3 +147,14 @@ def test_runs_per_motion_type_cover_every_type():
     assert not np.allclose(a.take.cam.t_cw, b.take.cam.t_cw)
     assert E.motion_type(mocap.Clip("x", None, "bandai-1", "walk-back", "old", 1, "")) == "backwards"
     assert E.motion_type(mocap.Clip("x", None, "reactidle", "idle", "acted", 1, "007")) == "idle"
+
+
+def test_lock_onset_plants_a_dash():
+    """A dash (test split, predicted contacts): its 2-3-frame stances are found a frame late, so
+    a plain lock lasts one frame and the zero-velocity term (t-1 and t) never acts;
+    `lock_onset` holds a lock's first frame to the frame before it and lowers the skate."""
+    obs, clean = _take("dash", 99)
+    states = E.run_contacts(obs, clean[0], clean[1])
+    off = _score(obs, E.run_recon(obs, clean[0], clean[1], states))
+    on = _score(obs, E.run_recon(obs, clean[0], clean[1], states, lock_onset=True))
+    assert on["skate"] < 0.85 * off["skate"], (off, on)
