@@ -37,8 +37,9 @@ G[root] = root rotation, p[root] = root position. Leaves have identity rotations
 `root` (7,) = position (3, metres) + world rotation (4) of MidHip, as in the frame schema.
 
 Inverse (`ik`): a single-child joint takes the shortest rotation (from its parent's frame)
-that points its rest offset at the child (twist about the bone = none: Spine has no twist,
-the torso's twist is all at Chest). A branch takes the rotation that best fits all its
+that points its rest offset at the child (twist about the bone = none), except Spine, which
+takes half of Chest's twist about the spine (the torso twists along its length; FK is the
+same). A branch takes the rotation that best fits all its
 children at once (weighted Kabsch: no child is favoured, so the fit is mirror-symmetric;
 left and right get the same error). So FK(ik(p)) == p (to float precision) whenever bone
 lengths match and each branch's children sit where the rest pose puts them relative to each
@@ -327,9 +328,23 @@ def ik(pos_m: np.ndarray, lengths_m: np.ndarray | None = None) -> tuple[np.ndarr
             d = (np.swapaxes(gp, -1, -2) @ d[..., None])[..., 0]      # in the parent's frame
             lm[..., js, :, :] = _between_m(REST_DIRS[kids], _unit(d))
             g[..., js, :, :] = gp @ lm[..., js, :, :]
+    _share_torso_twist(lm)
     lrot = quat.from_matrix(lm)
     root = np.concatenate([pos_m[..., ROOT, :], lrot[..., ROOT, :]], axis=-1)
     return lrot, root
+
+
+def _share_torso_twist(lm: np.ndarray) -> None:
+    """In place on local rotation matrices (..., J, 3, 3): half of Chest's twist about the
+    spine's axis moves to Spine (a spine twists along its length; the shortest-arc rule gave
+    Spine none). Spine turns about its own bone (the Chest offset's axis, rest Y), so Chest's
+    position and every world rotation from Chest up are unchanged: FK is the same."""
+    c = lm[..., CHEST, :, :]
+    # twist angle about Y (swing-twist): 2 atan2(q_y, q_w), q_y / q_w = (R02 - R20) / (1 + tr)
+    half = np.arctan2(c[..., 0, 2] - c[..., 2, 0], 1.0 + np.trace(c, axis1=-2, axis2=-1))
+    h = _axis_angle_m(np.broadcast_to(REST_DIRS[CHEST], half.shape + (3,)), np.sin(half), np.cos(half))
+    lm[..., SPINE, :, :] = lm[..., SPINE, :, :] @ h
+    lm[..., CHEST, :, :] = np.swapaxes(h, -1, -2) @ c
 
 
 # Levels of the tree for `retract`: joints whose parent is not a branch, grouped by depth.

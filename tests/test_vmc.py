@@ -146,11 +146,15 @@ def test_bent_torso_sends_spine_and_chest_rotations():
         got, _ = rx.frames(2)
     finally:
         rx.close()
-    for vf in got:
-        for name, j in (("Spine", sk.SPINE), ("Chest", sk.CHEST)):
-            q = np.asarray(vf.bones[name][1])
-            assert abs(q[3]) < 0.995, name                                   # not identity
-            assert abs(abs(q @ to_unity_quat(lrot[j])) - 1) < 1e-5, name    # the bend itself
+    for k, vf in enumerate(got):
+        q = {name: np.asarray(vf.bones[name][1]) for name in ("Spine", "Chest")}
+        assert all(abs(v[3]) < 0.995 for v in q.values())                  # not identity
+        if k == 0:                                                          # the frame's own rotations
+            for name, j in (("Spine", sk.SPINE), ("Chest", sk.CHEST)):
+                assert abs(abs(q[name] @ to_unity_quat(lrot[j])) - 1) < 1e-6, name
+        # Either way the two carry the whole bend (IK shares the twist between them).
+        both = quat.mul(from_unity_quat(q["Spine"]), from_unity_quat(q["Chest"]))
+        assert abs(abs(both @ quat.mul(lrot[sk.SPINE], lrot[sk.CHEST])) - 1) < 1e-6
         assert np.allclose(vf.bones["Neck"][1], [0, 0, 0, 1], atol=1e-5)
 
 
