@@ -128,6 +128,17 @@ for _j in ORDER[::-1]:
     if PARENTS[_j] >= 0:
         _SUBTREE[PARENTS[_j]] += _SUBTREE[_j]
 
+# The branch fits in one batch: each branch's children padded to the most any branch has.
+# A pad is the branch joint itself with weight 0 (a zero offset): it adds exact zeros.
+_BR = np.array(BRANCHES, int)
+_NKIDS = max(len(CHILDREN[b]) for b in BRANCHES)
+_BR_KIDS = np.array([list(CHILDREN[b]) + [b] * (_NKIDS - len(CHILDREN[b])) for b in BRANCHES])     # (B, C)
+_BR_WEIGHT = np.array([[_SUBTREE[c] for c in CHILDREN[b]] + [0.0] * (_NKIDS - len(CHILDREN[b]))
+                       for b in BRANCHES])
+_BR_REAL = np.array([c < len(CHILDREN[b]) for b in BRANCHES for c in range(_NKIDS)])   # (B * C,)
+_BR_CHILD = _BR_KIDS.ravel()[_BR_REAL]                                            # joints placed by a fit
+
+
 __all__ = ["J", "NAMES", "INDEX", "BODY25", "SPINE", "CHEST", "TORSO", "TORSO_FRACTIONS", "PARENTS",
            "OBS_PARENTS", "ROOT", "REST_DIRS", "DEFAULT_LENGTHS_M", "CHILDREN", "ORDER", "BONES", "BRANCHES",
            "rest_dirs", "rest_offsets", "rest_pose", "bone_lengths", "observed_lengths",
@@ -226,21 +237,25 @@ def _skew(k: np.ndarray) -> np.ndarray:
     return (k @ _SKEW).reshape(k.shape[:-1] + (3, 3))
 
 
+_I3 = np.eye(3)
+
+
 def _between_m(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Shortest rotation matrix (..., 3, 3) taking unit u to unit v (Rodrigues); u = -v: a
     half turn about an axis normal to u."""
-    u, v = np.broadcast_arrays(u, v)
-    k = _cross(u, v)
+    k = _cross(u, v)                             # u, v broadcast against each other
     c = np.sum(u * v, axis=-1)
     opp = c < -1 + 1e-9
-    if np.any(opp):
+    any_opp = bool(opp.any())
+    if any_opp:
+        u = np.broadcast_to(u, k.shape)
         alt = _cross(u, np.array([1.0, 0.0, 0.0]))
         alt = np.where(np.sum(alt * alt, -1, keepdims=True) < 1e-8, _cross(u, np.array([0.0, 1.0, 0.0])), alt)
         alt = _unit(alt)
         half = 2 * alt[..., :, None] * alt[..., None, :] - np.eye(3)
     # R = c I + [k]x + k k^T / (1 + c)
-    r = c[..., None, None] * np.eye(3) + _skew(k) + (k[..., :, None] * k[..., None, :]) / np.maximum(1 + c, 1e-9)[..., None, None]
-    return np.where(opp[..., None, None], half, r) if np.any(opp) else r
+    r = c[..., None, None] * _I3 + _skew(k) + (k[..., :, None] * k[..., None, :]) / np.maximum(1 + c, 1e-9)[..., None, None]
+    return np.where(opp[..., None, None], half, r) if any_opp else r
 
 
 def _axis_angle_m(axis: np.ndarray, s: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -280,18 +295,19 @@ def _fk_m(lm: np.ndarray, root_pos_m, lengths_m, return_global=False):
     return (p, quat.from_matrix(g)) if return_global else p
 
 
-def _branch_world(pos_m: np.ndarray, j: int, dirs: np.ndarray) -> np.ndarray:
-    """World rotation (..., 3, 3) of branch joint j: the rotation that best carries the rest
-    offsets of all its children onto where pos_m has them (weighted Kabsch, SVD). No child is
-    favoured: an exact 'primary' child put the whole fitting error on the others, and with
-    MidHip -> LHip and Neck -> LShoulder primary that was the right side (1.4x the left's
-    error). dirs (..., J, 3): rest_dirs of the lengths. A child's weight is the joints it carries (itself and its subtree): a hip moves
-    a whole leg."""
-    kids = list(CHILDREN[j])
-    b = pos_m[..., kids, :] - pos_m[..., j:j + 1, :]                  # (..., C, 3)
+def _branch_worlds(pos_m: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """World rotations (..., B, 3, 3) of the branch joints BRANCHES, in one batched SVD: the
+    rotation that best carries the rest offsets of all a branch's children onto where pos_m
+    has them (weighted Kabsch). No child is favoured: an exact 'primary' child put the whole
+    fitting error on the others, and with MidHip -> LHip and Neck -> LShoulder primary that
+    was the right side (1.4x the left's error). A child's weight is the joints it carries
+    (itself and its subtree): a hip moves a whole leg. All branches at once because each fit
+    reads only pos_m (per-branch calls were a third of the solver's retraction time).
+    dirs (..., J, 3): rest_dirs of the lengths."""
+    b = pos_m[..., _BR_KIDS, :] - pos_m[..., _BR, None, :]           # (..., B, C, 3)
     n = np.sqrt(np.sum(b * b, -1, keepdims=True))
-    a = dirs[..., kids, :] * n                                         # rest offsets, same lengths
-    H = np.einsum("...ci,...ck->...ik", a * _SUBTREE[kids, None], b)
+    a = dirs[..., _BR_KIDS, :] * n                                        # rest offsets, same lengths
+    H = np.einsum("...ci,...ck->...ik", a * _BR_WEIGHT[:, :, None], b)
     u, _, vt = np.linalg.svd(H)
     R = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
     d = np.sign(np.linalg.det(R))
@@ -316,9 +332,10 @@ def ik(pos_m: np.ndarray, lengths_m: np.ndarray | None = None) -> tuple[np.ndarr
     lm = np.broadcast_to(np.eye(3), lead + (J, 3, 3)).copy()
     g = np.broadcast_to(np.eye(3), lead + (J, 3, 3)).copy()
     dirs = rest_dirs(bone_lengths(pos_m) if lengths_m is None else lengths_m)
+    gb = _branch_worlds(pos_m, dirs)                                   # (..., B, 3, 3)
     for js, kids, brs in _IK_LEVELS:
         for b in brs:
-            gj = _branch_world(pos_m, b, dirs)
+            gj = gb[..., _BRANCH_SLOT[b], :, :]
             gp = g[..., PARENTS[b], :, :] if PARENTS[b] >= 0 else np.eye(3)
             lm[..., b, :, :] = np.swapaxes(gp, -1, -2) @ gj
             g[..., b, :, :] = gj
@@ -351,9 +368,9 @@ def _share_torso_twist(lm: np.ndarray) -> None:
 _DEPTH = np.zeros(J, int)
 for _j in ORDER[1:]:
     _DEPTH[_j] = _DEPTH[PARENTS[_j]] + 1
-_CHAIN_LEVELS = [np.array([j for j in ORDER if _DEPTH[j] == lv and PARENTS[j] not in BRANCHES])
-                 for lv in range(1, _DEPTH.max() + 1)]
-_BRANCH_BY_DEPTH = sorted(BRANCHES, key=lambda b: _DEPTH[b])
+_CHAIN = np.array([j for j in ORDER[1:] if PARENTS[j] not in BRANCHES], int)   # placed along their bone
+_LEVELS = [np.array([j for j in ORDER if _DEPTH[j] == lv], int) for lv in range(1, _DEPTH.max() + 1)]
+_BRANCH_SLOT = {b: i for i, b in enumerate(BRANCHES)}
 # ik: per depth, the single-child joints (and their child) and the branches at that depth.
 _IK_LEVELS = []
 for _lv in range(_DEPTH.max() + 1):
@@ -364,6 +381,7 @@ for _lv in range(_DEPTH.max() + 1):
 
 _LEGS = [tuple(INDEX[f"{s}{n}"] for n in ("Hip", "Knee", "Ankle", "Heel", "BigToe", "SmallToe"))
          for s in ("L", "R")]
+_LEG_INDEX = np.array(_LEGS)                  # (2, 6) left, right: hip, knee, ankle, heel, big toe, small toe
 
 
 def retract(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndarray = False,
@@ -383,34 +401,33 @@ def retract(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndar
     foot planted on its toes)."""
     x = np.asarray(pos_m, np.float64)
     L = np.asarray(lengths_m, np.float64)
+    dirs = rest_dirs(L)
+    R = _branch_worlds(x, dirs)                                        # (..., B, 3, 3)
+    off = np.empty_like(x)                                             # each joint from its parent
+    off[..., _CHAIN, :] = _unit(x[..., _CHAIN, :] - x[..., PARENTS[_CHAIN], :]) * L[..., _CHAIN, None]
+    rest = dirs[..., _BR_KIDS, :] * L[..., _BR_KIDS, None]                # (..., B, C, 3)
+    fit = np.einsum("...bik,...bck->...bci", R, rest)
+    off[..., _BR_CHILD, :] = fit.reshape(fit.shape[:-3] + (-1, 3))[..., _BR_REAL, :]
     q = np.empty_like(x)
     q[..., ROOT, :] = x[..., ROOT, :]
-    dirs = rest_dirs(L)
-    for lv in range(1, _DEPTH.max() + 1):
-        for b in _BRANCH_BY_DEPTH:                  # branch children at this depth
-            if _DEPTH[b] == lv - 1:
-                R = _branch_world(x, b, dirs)
-                kids = list(CHILDREN[b])
-                off = dirs[..., kids, :] * L[..., kids, None]
-                q[..., kids, :] = q[..., b:b + 1, :] + np.einsum("...ik,...ck->...ci", R, off)
-        js = _CHAIN_LEVELS[lv - 1]
-        if len(js):
-            ps = PARENTS[js]
-            q[..., js, :] = q[..., ps, :] + _unit(x[..., js, :] - x[..., ps, :]) * L[..., js, None]
+    for js in _LEVELS:
+        q[..., js, :] = q[..., PARENTS[js], :] + off[..., js, :]
     ff = np.broadcast_to(np.asarray(feet_first, bool), x.shape[:-2] + (2,))
-    for side, (hip, knee, ankle, heel, big, small) in enumerate(_LEGS):
-        if ff[..., side].any():
-            toe = None if toe_anchor is None else np.asarray(toe_anchor)[..., side]
-            leg = [knee, ankle, heel, big, small]
-            free = q[..., leg, :].copy()
-            _leg_ik(x, q, L, hip, knee, ankle, heel, big, small, toe)
-            if not ff[..., side].all():
-                q[..., leg, :] = np.where(ff[..., side, None, None], q[..., leg, :], free)
+    sides = np.flatnonzero(ff.reshape(-1, 2).any(axis=0))      # the legs any frame reaches by IK
+    if len(sides):                                             # both legs in one pass (side axis)
+        legs = _LEG_INDEX[sides]                               # (S, 6)
+        toe = None if toe_anchor is None else np.asarray(toe_anchor)[..., sides]
+        free = q[..., legs[:, 1:], :].copy()
+        _leg_ik(x, q, L, *legs.T, toe)
+        f = ff[..., sides]
+        if not f.all():
+            q[..., legs[:, 1:], :] = np.where(f[..., None, None], q[..., legs[:, 1:], :], free)
     return q
 
 
 def _leg_ik(x, q, L, hip, knee, ankle, heel, big, small, toe=None) -> None:
-    """In place on q: place the foot at x's heel (or big toe where `toe`), the ankle
+    """(Joint indices: ints, or (S,) arrays for S legs at once, toe then (..., S).)
+    In place on q: place the foot at x's heel (or big toe where `toe`), the ankle
     towards x's ankle, then the knee by two-bone IK from q's hip."""
     P = q[..., hip, :]
     H = x[..., heel, :]
