@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from planted.stream.layout import FOOT_POINT_INDEX, K25
+from planted.stream.layout import FOOT_POINT_INDEX
 
 from .camera import OrbitCamera
-from .pose import PoseView, bone_segments, joint_sides
+from .pose import NAMES, PoseView, bone_segments, joint_sides
 
 HERE = Path(__file__).resolve().parent
 GREEN, RED, GREY = (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.6, 0.6, 0.6)
@@ -36,7 +36,7 @@ MAX_CYLINDERS = 1024
 MAX_SPHERES = 128
 BONE_RADIUS_M, JOINT_RADIUS_M, MARKER_RADIUS_M, TRAIL_RADIUS_M = 0.02, 0.028, 0.04, 0.008
 FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])    # GL reads bottom-up; flipping clip y makes row 0 the top
-_NOT_FOOT = np.ones(K25, bool)              # (25,) joints drawn as plain spheres (foot points get markers)
+_NOT_FOOT = np.ones(len(NAMES), bool)       # (P,) joints drawn as plain spheres (foot points get markers)
 _NOT_FOOT[FOOT_POINT_INDEX] = False
 
 

@@ -91,6 +91,28 @@ def test_keypoints3d_fallback_is_y_up_on_the_floor():
     assert present.sum() == 5
 
 
+def test_the_trunk_is_drawn_through_the_torso_joints():
+    """The reconstruction's Spine and Chest: the trunk is drawn MidHip-Spine-Chest-Neck (a bent
+    spine shows bent); joints with BODY_25 only keep the straight Neck-MidHip bone."""
+    from planted.kinematics import quat, skeleton as sk
+    from planted.render.pose import INDEX, bone_segments
+    from tests.testpose import pose_frame
+    lrot = quat.identity((sk.J,))
+    lrot[sk.SPINE] = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), 0.4)
+    bent = pose_frame(lrot, np.zeros(3))
+    v = pose_from_frame(bent)
+    a, b, _ = bone_segments(v)
+    pairs = {(tuple(np.round(p, 6)), tuple(np.round(q, 6))) for p, q in zip(a, b)}
+    at = {n: tuple(np.round(v.points_m[INDEX[n]], 6)) for n in ("MidHip", "Spine", "Chest", "Neck")}
+    assert {(at["MidHip"], at["Spine"]), (at["Spine"], at["Chest"]), (at["Chest"], at["Neck"])} <= pairs
+    assert (at["Neck"], at["MidHip"]) not in pairs
+    old = bent.copy()
+    old.arrays["joints"], old.meta["joint_names"] = bent.arrays["joints"][:25], list(sk.NAMES[:25])
+    a, b, _ = bone_segments(pose_from_frame(old))
+    assert len(a) == 24                                                 # the BODY_25 limb list
+    assert any(np.allclose(p, bent["joints"][1]) and np.allclose(q, bent["joints"][8]) for p, q in zip(a, b))
+
+
 def test_trails_show_sliding_and_reset_on_gap():
     t = FootTrails(length=10)
     feet = np.zeros((4, 3))
