@@ -54,11 +54,11 @@ def main(argv=None) -> int:
                                                     g, check_finite=False))
 
     tm = S._torso_term(x, pb)
-    n = W * S.NV
+    index = S._hessian_index(tm, W * S.NV)          # cached by the solver's assembly plan
     rows = [("terms (all)", best_us(lambda: S.terms(x, pb, 2))),
             ("normal equations (all terms)", best_us(lambda: S.normal_equations(x, pb, 2))),
             ("  of which the torso bending term", best_us(lambda: S._torso_term(x, pb))
-             + best_us(lambda: S._hessian_entries(tm, n))),
+             + best_us(lambda: S._pair_values(tm, index))),
             (f"banded Cholesky solve, {S.NV} unknowns/frame, band {S.BAND}", chol_us(S.NV)),
             (f"  baseline: 25 joints, 75 unknowns/frame, band 150", chol_us(75)),
             ("retraction (skeleton.retract, both legs by IK)",
