@@ -103,3 +103,13 @@ def test_torso_lengths_split_the_measured_trunk():
     p = sk.rest_pose(v)
     assert abs(np.linalg.norm(p[INDEX["Neck"]] - p[sk.ROOT]) - 0.55) < 0.01
     assert abs(np.linalg.norm(p[INDEX["LShoulder"]] - p[INDEX["Neck"]]) - 0.2) < 0.01
+
+
+def test_parts_bench_runs(capsys):
+    """bench/recon_parts.py (what the torso costs, docs/recon.md) still runs against the solver."""
+    import runpy
+    from pathlib import Path
+    mod = runpy.run_path(str(Path(__file__).resolve().parents[1] / "bench" / "recon_parts.py"))
+    assert mod["main"](["--frames", "4", "--repeat", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "torso bending term" in out and "band 150" in out
