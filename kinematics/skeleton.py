@@ -21,7 +21,7 @@ Rest pose: a T-pose, Y up, facing +Z, the character's left = +X (the mocap conve
 The offset of joint j from its parent, in the parent's frame, is `rest_offsets(lengths_m)[j]`:
 REST_DIRS[j] * lengths_m[j] (spine and neck up, arms along -X (right) / +X (left), legs down,
 heels down-back, toes +Z), except the shoulders, which sit level with the Neck beside it:
-(-+w, h, 0) from the Chest, h = the Chest-Neck length, w = sqrt(L^2 - h^2) (`shoulder_dirs`).
+(-+w, h, 0) from the Chest, h = the Chest-Neck length, w = sqrt(L^2 - h^2) (`rest_dirs`).
 
 Torso proportions (`TORSO_FRACTIONS`): heights over stature H from Drillis & Contini (1966),
 as drawn in Winter, Biomechanics and Motor Control of Human Movement (4th ed., Fig. 4.1):
