@@ -99,7 +99,7 @@ def test_model_auto_runs_lite_for_a_second_after_a_late_frame():
     src = Slow(str(need(TAIJI)), max_frames=8, estimator=auto, pace_fps=30.0)
     src.setup()
     frames = list(src.frames())
-    assert src.counters["late"] >= 1 and 1 <= src.counters["lite_frames"] <= 5
+    assert src.counters["late"] >= 1 and 1 <= src.counters["lite_frames"] <= 7   # frame 0 is never late
     image = cv2.VideoCapture(str(TAIJI)).read()[1]
     cam = frames[0].camera
     auto.reset()
