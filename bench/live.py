@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import sys
 import tempfile
 import threading
@@ -39,28 +38,16 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from bench.latency import Receiver as LoopbackReceiver  # noqa: E402
+
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 TICK = os.sysconf("SC_CLK_TCK")
 CORES = 2
 
 
-class Receiver(threading.Thread):
-    def __init__(self):
-        super().__init__(daemon=True)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
-        self.port = self.sock.getsockname()[1]
-        self.got: list[tuple[int, bytes]] = []
-        self.stop = threading.Event()
-
-    def run(self):
-        while not self.stop.is_set():
-            try:
-                self.got.append((time.monotonic_ns(), self.sock.recv(65535)))
-            except (socket.timeout, OSError):
-                continue
+class Receiver(LoopbackReceiver):
+    """bench/latency.py's loopback VMC receiver, read back as frames."""
 
     def frames(self) -> list[tuple[int, float]]:
         """(arrival ns, t s) per frame, at the datagram carrying /VMC/Ext/T."""
