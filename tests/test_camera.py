@@ -94,9 +94,10 @@ def test_model_auto_runs_lite_for_a_second_after_a_late_frame():
     class Slow(VideoSource):
         def estimate(self, image):
             if self.counters["frames"] == 2:
-                time.sleep(0.1)                       # one slow frame: the next one is late
+                time.sleep(0.3)                       # one slow frame: the next one is late
             return super().estimate(image)
-    src = Slow(str(need(TAIJI)), max_frames=8, estimator=auto, pace_fps=30.0)
+    # paced at 10 fps: a first frame with the detector (60+ ms on a busy box) stays on time
+    src = Slow(str(need(TAIJI)), max_frames=8, estimator=auto, pace_fps=10.0)
     src.setup()
     frames = list(src.frames())
     assert src.counters["late"] >= 1 and 1 <= src.counters["lite_frames"] <= 5
