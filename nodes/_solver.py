@@ -91,6 +91,11 @@ class Weights:
                      bending energy: the bend is spread over both and a straight trunk costs
                      nothing). It places the unobserved joints; the observations of the
                      neck, shoulders and head still bend the torso
+    sigma_trunk_2d_m -- in frames without 3D keypoints, the four hips-to-shoulders distances held
+                     at the rest pose's: from 2D alone the torso's bend and twist are not
+                     observable (sigma_bend 0.01-0.001 in those frames did not help: the twist
+                     stayed free). Real take, JSON, cam01 + cam04, live PA-MPJPE none / K:
+                     off 186.9 / 243.1, 0.01: 166.1 / 180.2, 0.001: 135.3 / 133.9 mm (0: off)
     huber         -- robust 2D/3D observation residuals beyond this many sigmas (IRLS)
     damping       -- Marquardt damping (times diag(J^T J)) of stage 1
     damping2      -- stage 2 damping: the LM analogue of the paper's one-tenth learning rate
@@ -110,6 +115,7 @@ class Weights:
     sigma_floor_m: float = 0.03
     sigma_pen_m: float = 0.003
     sigma_bend: float = 0.2
+    sigma_trunk_2d_m: float = 0.001
     huber: float = 2.5
     damping: float = 1e-4
     damping2: float = 1e-3
@@ -335,6 +341,16 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
         s = sj[t, k]
         out.append(Term((x[t, k] - pb.emit_m[t, k]) * s[:, None], [(_base(t, k), _eye(s, len(t)))]))
     out.append(_torso_term(x, pb))
+    if w.sigma_trunk_2d_m > 0:
+        t2 = np.flatnonzero(~pb.mask3d.any(axis=1))
+        if len(t2):
+            rest = sk.rest_pose(pb.lengths_m)
+            a = np.array([INDEX[n] for n in ("LHip", "RHip", "LHip", "RHip")])
+            b = np.array([INDEX[n] for n in ("LShoulder", "RShoulder", "RShoulder", "LShoulder")])
+            d = np.linalg.norm(rest[a] - rest[b], axis=-1)
+            tt2 = np.repeat(t2, 4)
+            out.append(_dist_term(x, tt2, np.tile(a, len(t2)), np.tile(b, len(t2)), np.tile(d, len(t2)),
+                                  w.sigma_trunk_2d_m))
     if stage >= 2:
         out += _contact_terms(x, pb)
     return out

@@ -115,3 +115,23 @@ def test_parts_bench_runs(capsys):
     assert mod["main"](["--frames", "4", "--repeat", "1"]) == 0
     out = capsys.readouterr().out
     assert "torso bending term" in out and "band 150" in out
+
+
+def test_from_2d_alone_the_trunk_is_held_as_at_rest():
+    """Without 3D keypoints (OpenPose JSON) the bend and twist of the torso are not observable:
+    the hips-to-shoulders distances are held at the rest pose's (sigma_trunk_2d_m), so the
+    trunk does not wander in depth. Off, they drift from it (the real take's JSON: live PA-MPJPE
+    186.9 -> 135.3 mm on cam01 + cam04 with the hold, docs/eval-real.md)."""
+    _, frames = _bent_take()
+    for f in frames:
+        del f.arrays["keypoints3d"]
+    held, _ = _reconstruct(frames)
+    loose, _ = _reconstruct(frames, sigma_trunk_2d_m=0.0)
+    rest = sk.rest_pose(sk.DEFAULT_LENGTHS_M)
+    a = [INDEX[n] for n in ("LHip", "RHip", "LHip", "RHip")]
+    b = [INDEX[n] for n in ("LShoulder", "RShoulder", "RShoulder", "LShoulder")]
+
+    def off_rest(p):
+        d = np.linalg.norm(p[15:, a] - p[15:, b], axis=-1)
+        return np.abs(d / np.linalg.norm(rest[a] - rest[b], axis=-1) - 1).mean()
+    assert off_rest(held) < 0.005 and off_rest(held) < 0.2 * off_rest(loose)   # measured 0.0002, 0.027
