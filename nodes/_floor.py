@@ -96,48 +96,36 @@ def floor_depth_ratios(plane: tuple[np.ndarray, float], uv_px: np.ndarray, obs_c
 
 
 class FootLift:
-    """A scale of the output about the camera centre that puts the feet in contact on the floor.
+    """A vertical offset of the output that puts the feet in contact on the fitted floor.
 
     A body reconstructed at the wrong depth along the camera's rays has its planted feet
     above or below the floor by about camera height x depth error (a runner 9 % too near a
     camera 1.7 m high: 15 cm above it); a floor term pulls only the foot and bends the leg
-    (PA-MPJPE cost, docs/recon.md). Instead the whole emitted body moves along the rays: in the
-    camera frame x -> s x, which keeps every joint's 2D projection exactly and is a similarity
-    (PA-MPJPE and the pose unchanged). A foot point p_cam is at world height s (n . p) + d
-    (floor n . p + d = 0, n the up normal), so the scale that puts a median foot point in
-    contact on the floor is -d / median(n . p). `update(normal_dist_m, d_m)` per emitted frame
-    takes n . p (P,) of its foot points in contact before the scale (none: the scale holds) and
-    moves the scale towards the median of the last `history` targets, at `rate` of the
-    difference per frame and at most `max_step` (0.0002: a planted foot 4 m away moves 0.8 mm
-    along its ray, the skate this costs), within [1 / max_scale, max_scale]; with `snap` the
-    first target is taken at once (a given floor is right from the start). ReconNode uses it
-    only with a given floor. (Before: a vertical offset; it moved the body off its 2D, 2D px
-    on the real take 36.6 -> 64.9 on video with the floor given, docs/recon.md.)
+    (PA-MPJPE cost, docs/recon.md). Instead the whole emitted body moves along the floor's
+    normal: the pose, its image-free metrics and the foot speeds along the floor do not change.
+    `update(heights_m)` per emitted frame takes the world heights (P,) of its foot points
+    in contact before the offset (none: the offset holds) and moves it towards their median, at
+    `rate` per frame and at most `max_step_m` (the fitted floor passes through the foot points
+    in contact, and the floor terms hold them at 0 too; the mocap's are 0-1 cm above its floor).
+    Measured (docs/recon.md): rate 0.5 and 3 cm against 0.7 and 5 cm, 1.0 and 10 cm: the
+    faster ones hardly lower the foot height further and bob the body more.
     """
 
-    def __init__(self, rate: float = 0.02, max_step: float = 0.0002, max_scale: float = 1.5, history: int = 30,
-                 snap: bool = True):
-        self.rate, self.max_step, self.max_scale, self.history = rate, max_step, max_scale, history
-        self.snap = snap
+    def __init__(self, rate: float = 0.5, max_step_m: float = 0.03, max_lift_m: float = 1.0):
+        self.rate, self.max_step_m, self.max_lift_m = rate, max_step_m, max_lift_m
         self.reset()
 
     def reset(self) -> None:
-        self.scale = 1.0
-        self.targets: list[float] = []
+        self.value_m = 0.0
 
-    def update(self, normal_dist_m: np.ndarray, d_m: float) -> float:
-        a = np.asarray(normal_dist_m, np.float64)
-        a = a[np.isfinite(a)]
-        below = float(np.median(a)) if len(a) else 0.0
-        if below < -1e-3 and d_m > 0:                     # feet below the camera, camera above the floor
-            self.targets = (self.targets + [-d_m / below])[-self.history:]
-            target = float(np.clip(np.median(self.targets), 1.0 / self.max_scale, self.max_scale))
-            if len(self.targets) == 1 and self.snap:
-                self.scale = target                      # the first contact: at once, one jump
-            else:
-                step = np.clip(self.rate * (target - self.scale), -self.max_step, self.max_step)
-                self.scale += float(step)
-        return self.scale
+    def update(self, heights_m: np.ndarray) -> float:
+        h = np.asarray(heights_m, np.float64)
+        h = h[np.isfinite(h)]
+        if len(h):
+            target = float(np.clip(np.median(h), -self.max_lift_m, self.max_lift_m))
+            step = np.clip(self.rate * (target - self.value_m), -self.max_step_m, self.max_step_m)
+            self.value_m += float(step)
+        return self.value_m
 
 
 class FloorEstimate:

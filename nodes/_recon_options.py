@@ -48,9 +48,8 @@ class _ReconCore:
                                "root), off; auto picks", choices=("auto", "camera", "relative", "off"))
     floor_terms: str = option("auto", "floor and no-penetration terms: auto = only with a floor from "
                                       "options or depth", choices=("auto", "on", "off"))
-    foot_lift: bool = option(True, "with a given floor (camera_height_m): the emitted body is scaled about the camera "
-                                   "centre (along the rays: its 2D and pose are kept) so that its feet in contact "
-                                   "rest on the floor")
+    foot_lift: bool = option(True, "the emitted body moves along the floor normal so that its feet in contact rest "
+                                   "on the floor (the pose and the foot speeds along it are unchanged)")
     camera_height_m: float | None = option(None, "the floor given: camera height above it (else fitted)", "m")
     camera_pitch_deg: float | None = option(None, "the floor given: camera pitch (else fitted)", "deg")
     shape_s: float = option(2.0, "bone lengths estimated over the first shape_s of 3D keypoints", "s")

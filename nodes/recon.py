@@ -102,10 +102,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
     zv_space          -- world (3D zero velocity) | image (the paper's 2D variant)
     w_zv              -- zero-velocity weight (paper 0.5)
     kp3d              -- auto | camera (absolute: depth) | relative (shape only + coarse root) | off
-    foot_lift         -- with a given floor (camera_height_m): the emitted body is scaled about
-                         the camera centre (moved along the rays: its 2D is kept) so that its
-                         feet in contact rest on the floor (nodes/_floor.FootLift; meta
-                         floor.lift_scale)
+    foot_lift         -- the emitted body moves along the floor normal so that its feet in
+                         contact rest on the floor (nodes/_floor.FootLift; meta floor.lift_m)
     camera_height_m, camera_pitch_deg -- the floor given as options (else fitted)
     shape_s, refine_s -- bone lengths: estimated over shape_s, refined until refine_s, then held
     body_scale        -- default bone lengths times this (used until 3D keypoints give lengths)
@@ -165,11 +163,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.reset_gap_ns = int(reset_gap_s * 1e9)
         self.weights = S.Weights(w_zv=float(w_zv), **wparams)
         self.floor = FloorEstimate(camera_height_m, camera_pitch_deg)
-        # Only with a given floor: a fitted one passes through these very feet, so the lift could only
-        # chase their noise, and along the rays that moves planted feet (test run, rate 0.05: skate
-        # 1.9 -> 3.4 mm/frame, foot height 40 -> 47 mm). A given floor is right from the first frame: the first
-        # scale is taken at once (docs/recon.md, the foot lift).
-        self.lift = FootLift() if foot_lift and camera_height_m is not None else None
+        self.lift = FootLift() if foot_lift else None
         self.lock_onset, self.onset_radius_m = bool(lock_onset), float(onset_radius_m)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
@@ -375,16 +369,12 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         row = self.rows[e]
         # Every solver step ends in a retraction with the current lengths, so the window is a
         # pose of the skeleton: the rotations of its IK reproduce it by FK (fk_err_mm).
-        scale = 1.0
+        joints = self.floor.to_world(self.x[e])
         if self.lift is not None and self.floor.known and self.foot_lock != "never":
-            # along the camera's rays (a scale about the camera centre): the 2D stays exact
-            feet = self.x[e, FOOT_POINT_INDEX[row.contact >= 0.5]]
-            scale = self.lift.update(feet @ self.floor.nw, self.floor.dw)
-        joints = self.floor.to_world(scale * self.x[e])
-        lengths_m = scale * self.lengths.value          # (J,) the emitted body's, scaled with it
-        lrot, root = sk.ik(joints, lengths_m)
+            joints[:, 1] -= self.lift.update(joints[FOOT_POINT_INDEX[row.contact >= 0.5], 1])
+        lrot, root = sk.ik(joints, self.lengths.value)
         row.emitted, row.emit_cam = True, self.x[e].copy()
-        fk_err = float(np.abs(sk.bone_lengths(joints)[sk.BONES] - lengths_m[sk.BONES]).max())
+        fk_err = float(np.abs(sk.bone_lengths(joints)[sk.BONES] - self.lengths.value[sk.BONES]).max())
         floor_from = row.evidence if self.foot_lock == "ground" else row.contact
         if floor_from.max() >= 0.5 and self.floor.source != "options":
             pts = self.x[e, FOOT_POINT_INDEX[floor_from >= 0.5]]
@@ -393,12 +383,12 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         g.arrays["joints"] = joints.astype(np.float32)
         g.arrays["rotations"] = lrot.astype(np.float32)
         g.arrays["root"] = np.r_[joints[sk.ROOT], lrot[sk.ROOT]].astype(np.float32)
-        g.arrays["bone_lengths"] = lengths_m.astype(np.float32)
+        g.arrays["bone_lengths"] = self.lengths.value.astype(np.float32)
         g.meta["joint_names"] = list(sk.NAMES)
         g.meta["lag_frames"] = int(g.meta.get("lag_frames", 0)) + self.lag
         g.meta["floor"] = self.floor.info()
         if self.lift is not None:
-            g.meta["floor"]["lift_scale"] = round(self.lift.scale, 5)
+            g.meta["floor"]["lift_m"] = round(self.lift.value_m, 4)
         g.meta["recon"] = {
             "stage": stage, "person": row.person, "observed_2d": int((row.conf > 0).sum()),
             "observed_3d": int(row.mask3d.sum()), "intrinsics": intr, "contacts_in": has_contacts,

@@ -81,35 +81,14 @@ def test_world_frame_turns_about_a_planted_foot_without_jumps():
 
 
 def test_foot_lift_follows_the_feet_in_contact_and_holds_without_them():
-    """Camera 1.5 m above the floor, feet in contact 22 cm above it (n . p = -1.28): the scale
-    moves towards 1.5 / 1.28 in bounded steps (max_step), then holds through frames without
-    contact; a reset starts from 1. With snap (a given floor) the first target is taken at once."""
-    lift = FootLift(rate=1.0, max_step=0.05, history=1, snap=False)
-    steps = [lift.update(np.array([-1.28, -1.29, -1.27]), 1.5) for _ in range(6)]
-    assert np.allclose(steps[:3], [1.05, 1.10, 1.15])
-    assert abs(steps[-1] - 1.5 / 1.28) < 1e-9
-    assert lift.update(np.array([]), 1.5) == steps[-1] and lift.update(np.array([np.nan]), 1.5) == steps[-1]
-    slow = FootLift(rate=0.5, max_step=1.0, history=1, snap=False)
-    assert abs(slow.update(np.array([-1.0]), 1.5) - 1.25) < 1e-9
-    snap = FootLift(rate=0.0, max_step=0.0, snap=True)
-    assert abs(snap.update(np.array([-1.0]), 1.5) - 1.5) < 1e-9 and snap.update(np.array([-1.2]), 1.5) == 1.5
+    """Feet in contact 22 cm above the fitted floor: the offset moves there in bounded steps
+    (max_step_m), then holds through frames without contact; a reset starts from 0."""
+    lift = FootLift(rate=1.0, max_step_m=0.05)
+    steps = [lift.update(np.array([0.22, 0.21, 0.23])) for _ in range(6)]
+    assert np.allclose(steps[:4], [0.05, 0.10, 0.15, 0.20])
+    assert abs(steps[-1] - 0.22) < 1e-9
+    assert lift.update(np.array([])) == steps[-1] and lift.update(np.array([np.nan])) == steps[-1]
+    slow = FootLift(rate=0.5, max_step_m=1.0)
+    assert abs(slow.update(np.array([0.4])) - 0.2) < 1e-9
     lift.reset()
-    assert lift.scale == 1.0
-
-
-def test_foot_lift_moves_the_body_along_the_rays():
-    """The scale puts the feet on the floor and keeps the 2D: a body 10 % too near the camera
-    (feet 15 cm above a floor 1.5 m below, pitched 20 degrees) is scaled back onto the floor;
-    every joint projects where it did, and the pose is the same up to scale."""
-    n, d = plane_from_pitch(1.5, 20.0)
-    rng = np.random.default_rng(3)
-    body = rng.normal(0, 0.3, (25, 3)) + [0.2, 0.0, 4.0]
-    body[:3] -= (body[:3] @ n + d)[:, None] * n               # three foot points on the floor
-    near = 0.9 * body
-    lift = FootLift(snap=True)
-    s = lift.update(near[:3] @ n, d)
-    out = s * near
-    assert np.abs(out[:3] @ n + d).max() < 0.03                        # feet back on the floor
-    assert np.abs(near[:3] @ n + d).min() > 0.1                        # they were not before
-    assert np.allclose(out[:, :2] / out[:, 2:], near[:, :2] / near[:, 2:], atol=1e-12)   # the 2D kept
-    assert abs(s - 1 / 0.9) < 0.02
+    assert lift.value_m == 0.0

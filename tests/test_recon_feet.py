@@ -31,13 +31,13 @@ def _score(obs, out):
 
 @pytest.fixture(scope="module")
 def run_scores():
-    """A real run (90 frames, true contacts): the floor estimated, the true floor given (with
-    and without the foot lift), no intrinsics in the frames, no foot lift."""
+    """A real run (90 frames, true contacts) three ways: the floor estimated, the true floor
+    given, no intrinsics in the frames."""
     obs, clean = _take("run", 90)
     h, pitch = E.true_camera(obs.take.cam)
     go = lambda **kw: _score(obs, E.run_recon(obs, clean[0], clean[1], obs.contacts, **kw))   # noqa: E731
     return {"estimated": go(), "given": go(camera_height_m=h, camera_pitch_deg=pitch), "no-intrinsics": go(intrinsics=False),
-            "no-lift": go(foot_lift=False), "given-no-lift": go(camera_height_m=h, camera_pitch_deg=pitch, foot_lift=False)}
+            "no-lift": go(foot_lift=False)}
 
 
 def test_upright_removes_a_runners_lean():
@@ -72,26 +72,16 @@ def test_floor_depth_ratio_recovers_a_depth_error():
 
 def test_floor_under_a_run(run_scores):
     """A real run, true contacts: the floor is found within a few degrees and the feet in
-    contact sit on it within 4.5 cm (median): the body's depth along the camera's rays wanders
-    by several per cent on a run, so its planted feet float by camera height x that error. With
-    a fitted floor the foot lift is off (the floor passes through these feet; lifting along the
-    rays could only chase their noise and moved planted feet: skate 1.9 -> 3.4 mm/frame)."""
+    contact sit on it within 4 cm (median). Without the foot lift (the body's depth along the
+    camera's rays wanders by several per cent on a run, so its planted feet float by camera
+    height x that error) they are 4.1 cm off on these 90 frames (the test split's runs: 10 cm,
+    docs/recon.md), 3.0 with it; the lift moves only the emitted body along the floor normal,
+    so the pose and the foot speed along the floor are the same with and without it."""
     s, off = run_scores["estimated"], run_scores["no-lift"]
     assert s["pitch"] < 5.0, s
-    assert s["foot_h"] < 0.045, s
+    assert s["foot_h"] < 0.04 and s["foot_h"] < 0.8 * off["foot_h"], (s, off)
     assert s["skate"] < 0.006, s
-    assert s == off, (s, off)
-
-
-def test_the_foot_lift_keeps_the_pose_and_lowers_the_feet_on_a_given_floor(run_scores):
-    """The true floor given: the lift scales the body about the camera centre (a similarity:
-    PA-MPJPE identical), its feet in contact come closer to the floor (measured 7.0 -> 5.9 mm
-    median) and the skate it costs (planted feet move along their rays as the scale changes)
-    stays small (1.6 -> 2.0 mm/frame)."""
-    s, off = run_scores["given"], run_scores["given-no-lift"]
-    assert abs(s["pa"] - off["pa"]) < 1e-6, (s, off)
-    assert s["foot_h"] < 0.9 * off["foot_h"], (s, off)
-    assert s["skate"] < off["skate"] + 0.001, (s, off)
+    assert abs(s["pa"] - off["pa"]) < 1e-6 and abs(s["skate"] - off["skate"]) < 1e-6, (s, off)
 
 
 def test_a_given_floor_helps(run_scores):
