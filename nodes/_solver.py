@@ -91,6 +91,8 @@ class Weights:
                      bending energy: the bend is spread over both and a straight trunk costs
                      nothing). It places the unobserved joints; the observations of the
                      neck, shoulders and head still bend the torso
+    sigma_pelvis_m -- change per frame of the hip axis (LHip - RHip): the pelvis turns smoothly
+                     (0: off)
     sigma_trunk_2d_m -- in frames without 3D keypoints, the four hips-to-shoulders distances held
                      at the rest pose's: from 2D alone the torso's bend and twist are not
                      observable (sigma_bend 0.01-0.001 in those frames did not help: the twist
@@ -116,6 +118,7 @@ class Weights:
     sigma_pen_m: float = 0.003
     sigma_bend: float = 0.2
     sigma_trunk_2d_m: float = 0.001
+    sigma_pelvis_m: float = 0.0
     huber: float = 2.5
     damping: float = 1e-4
     damping2: float = 1e-3
@@ -309,6 +312,17 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
         r = (x[2:] - 2 * x[1:-1] + x[:-2]).reshape(n, 3) * s      # rows (t, k), t = 1 .. W-2
         out.append(Term(r, [(bm, _eye(s, n)), (b0, _eye(-2 * s, n)), (bp, _eye(s, n))],
                         const=("acc", W, s)))
+    if W >= 2 and w.sigma_pelvis_m > 0:
+        # The hips are 13 cm apart: a few mm of noise on each turns the pelvis (VMC Hips) by
+        # degrees a frame. A velocity term (t-1, t) on the hip axis, not an acceleration one:
+        # (t-1, LHip) against (t+1, RHip) would couple wider than the band.
+        lh, rh = INDEX["LHip"], INDEX["RHip"]
+        a = x[:, lh] - x[:, rh]                                      # (W, 3) hip axis
+        n, s = W - 1, 1.0 / w.sigma_pelvis_m
+        t = np.arange(1, W)
+        slots = [(_base(t - dt, k), _eye(c * sign * s, n))
+                 for dt, c in ((0, 1.0), (1, -1.0)) for k, sign in ((lh, 1.0), (rh, -1.0))]
+        out.append(Term((a[1:] - a[:-1]) * s, slots))
     if W >= 2:
         b0, bm = win["vel"]
         n, s = len(b0), 1.0 / w.sigma_vel_m

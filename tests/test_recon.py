@@ -238,3 +238,24 @@ def test_mirrored_clip_gives_the_mirrored_reconstruction(walk):
     err = np.linalg.norm(cam[:, sk.BODY25] - gt, axis=-1).mean(0)
     err_m = np.linalg.norm(back[:, sk.BODY25] - gt, axis=-1).mean(0)
     assert np.abs(err - err_m).max() < 5e-4
+
+
+def test_pelvis_option_steadies_the_hip_axis(walk):
+    """sigma_pelvis_m (off by default) holds the hip axis' change per frame: with noisy hips
+    the pelvis turns less per frame, nearer the truth's."""
+    take, kp2d, kp3d = walk
+    rng = np.random.default_rng(1)
+    noisy2, noisy3 = kp2d.copy(), kp3d.copy()
+    hips = [sk.INDEX["LHip"], sk.INDEX["RHip"]]
+    noisy2[:, hips, :2] += rng.normal(0, 3.0, (len(kp2d), 2, 2)).astype(np.float32)
+    noisy3[:, hips] += rng.normal(0, 0.01, (len(kp3d), 2, 3)).astype(np.float32)
+
+    def turn_deg(j):                                     # (n, J, 3) -> (n-1,) hip axis turn per frame
+        a = j[:, sk.INDEX["LHip"]] - j[:, sk.INDEX["RHip"]]
+        a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        return np.degrees(np.arccos(np.clip(np.sum(a[1:] * a[:-1], -1), -1, 1)))
+
+    free, held = ([g["joints"] for g in _run(ReconNode(**p), _frames(take, noisy2, noisy3))]
+                  for p in ({}, {"sigma_pelvis_m": 0.02}))
+    free, held = (turn_deg(np.array(j, np.float64)[10:]) for j in (free, held))
+    assert held.mean() < 0.75 * free.mean(), (held.mean(), free.mean())   # measured 1.6 against 5.8 deg
