@@ -9,7 +9,9 @@ recon -> sinks, processes mode, live flow (latest wins: a frame a node cannot ta
 is dropped and counted). Sinks: web:0 (the preview, rendered and JPEG-encoded per frame),
 vmc:127.0.0.1:PORT (a UDP socket in this process receives every datagram), mcap:FILE.
 Per run:
-  drops      frames dropped anywhere in the graph, and frames the source read late
+  drops      frames dropped anywhere in the graph plus frames the source skipped (it plays the
+             video like a camera, skip_late: a frame it has no time for is dropped and
+             counted, never queued); late: frames it found more than a period overdue
   received   frames whose /VMC/Ext/T reached the UDP receiver
   latency    capture instant -> last VMC datagram sent (the VMC sink's own figure: the
              capture hop, monotonic, is stamped by the source when it reads the image);
@@ -17,6 +19,10 @@ Per run:
              schedule, give the spread: p99 - p50 of arrival - (first arrival + t))
   CPU        user + system time of the run's processes (supervisor and nodes) from 3 s after
              the start (start-up done) to the source's last frame, as % of two cores
+--levers adds a run with two of the issue's levers: the landmark model `auto` (the lite
+model for a second after the source read a frame late, else full: `--param source.model=auto`;
+docs/speed.md gives lite's difference from full) and the preview rendered at 640x360
+(`--param web.width=640 --param web.height=360`).
 Targets (issue 14): zero drops, latency p99 <= 50 ms, CPU <= 75 % of two cores.
 """
 from __future__ import annotations
@@ -82,7 +88,8 @@ def tree_ticks(root: int) -> int:
     return total
 
 
-def one_run(fps: float, frames: int, preview: bool, tmp: Path) -> dict:
+def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "full",
+            preview_size: tuple[int, int] = (1280, 720)) -> dict:
     from planted.stream.graphs import standard_graph
     from planted.stream.runner import run_graph
     from planted.stream.paths import SHARED_DATA
@@ -90,18 +97,22 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path) -> dict:
     rx = Receiver()
     rx.start()
     sinks = (["web:0"] if preview else []) + [f"vmc:127.0.0.1:{rx.port}", f"mcap:{tmp / 'live.mcap'}"]
-    g = standard_graph(f"video:{video}", sinks, {"source": {"pace_fps": fps, "max_frames": frames}})
+    params = {"source": {"pace_fps": fps, "max_frames": frames, "model": model, "skip_late": True}}
+    if preview:
+        params["web"] = {"width": preview_size[0], "height": preview_size[1]}
+    g = standard_graph(f"video:{video}", sinks, params)
     cpu: dict = {}
     t_start = time.monotonic()
 
     def sample():                                   # steady state: after start-up, before the end
         t_a = t_start + 3.0
-        t_b = t_start + 1.0 + frames / fps          # start-up ~1 s (bench/start.py)
+        t_b = t_start + frames / fps - 0.5          # before the last frame (start-up ~1 s: bench/start.py)
         time.sleep(max(0.0, t_a - time.monotonic()))
         a, ta = tree_ticks(os.getpid()), time.monotonic()
         time.sleep(max(0.5, t_b - time.monotonic()))
         b, tb = tree_ticks(os.getpid()), time.monotonic()
-        cpu["pct"] = 100.0 * (b - a) / TICK / (tb - ta) / CORES
+        # a node that ended between the samples takes its ticks along: no figure then
+        cpu["pct"] = 100.0 * (b - a) / TICK / (tb - ta) / CORES if b >= a else float("nan")
         cpu["window_s"] = tb - ta
     th = threading.Thread(target=sample, daemon=True)
     th.start()
@@ -116,7 +127,8 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path) -> dict:
     arr = np.array([a for a, _ in got], np.float64)
     ts = np.array([t for _, t in got], np.float64)
     spread = (arr - arr[0]) * 1e-9 - (ts - ts[0]) if len(got) else np.zeros(1)
-    return {"drops": res.total("drops"), "late": int(src.get("late", 0)), "received": len(got),
+    return {"drops": res.total("drops") + int(src.get("skipped", 0)), "late": int(src.get("late", 0)),
+            "received": len(got),
             "frames": frames, "p50": vmc.get("e2e_latency_p50_us", 0) / 1e3,
             "p99": vmc.get("e2e_latency_p99_us", 0) / 1e3,
             "spread_ms": float(np.percentile(spread, 99) - np.percentile(spread, 50)) * 1e3,
@@ -129,6 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--levers", action="store_true",
+                    help="a third run: model auto (lite while the source runs late) and the preview at 640x360")
     a = ap.parse_args(argv)
     print(f"live bench: hybrik_taiji.mp4 paced at {a.fps:g} fps, {a.frames} frames; load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared: timings are noisy)")
@@ -139,15 +153,23 @@ def main(argv=None) -> int:
                 r = one_run(a.fps, a.frames, preview, Path(tmp))
                 r["name"] = "web + vmc + mcap" if preview else "vmc + mcap (no preview)"
                 rows.append(r)
+            if a.levers:
+                r = one_run(a.fps, a.frames, True, Path(tmp), "auto", (640, 360))
+                r["name"] = "auto, web 640x360 + ..."
+                rows.append(r)
     print(f"\n{'sinks':24s} {'drops':>5s} {'late':>5s} {'recv':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
           f"{'spread ms':>9s} {'CPU %':>6s}  exit")
     for r in rows:
         print(f"{r['name']:24s} {r['drops']:5d} {r['late']:5d} {r['received']:4d}/{r['frames']:<4d} "
               f"{r['p50']:7.1f} {r['p99']:7.1f} {r['spread_ms']:9.1f} {r['cpu']:6.1f}  {r['exit']}")
-    full = [r for r in rows if r["name"].startswith("web")]
-    ok = all(r["drops"] == 0 and r["p99"] <= 50 and r["cpu"] <= 75 for r in full)
-    print(f"targets with the preview (0 drops, p99 <= 50 ms, CPU <= 75 % of {CORES} cores): "
-          f"{'met' if ok else 'MISSED'}")
+    ok = True
+    for r in rows:
+        if "web" not in r["name"]:
+            continue
+        met = r["drops"] == 0 and r["p99"] <= 50 and r["cpu"] <= 75
+        ok &= met or r["name"].startswith("auto")            # the default graph decides the exit status
+        print(f"targets for {r['name']!r} (0 drops, p99 <= 50 ms, CPU <= 75 % of {CORES} cores): "
+              f"{'met' if met else 'MISSED'}")
     return 0 if ok else 1
 
 

@@ -51,6 +51,7 @@ NV = 3 * J                      # variables per frame
 BAND = 2 * NV                   # acceleration couples (t, joint, axis) and (t + 2, joint, axis)
 FOOT = FOOT_POINT_INDEX         # (4,) LBigToe, LHeel, RBigToe, RHeel
 PEN_JOINTS = np.array(sorted(set(FOOT) | {INDEX["LSmallToe"], INDEX["RSmallToe"]}))
+TIE_GATE_M = 0.08              # the root-foot tie only where the 3D foot agrees with the window's
 _BONE_CHILD = sk.BONES
 _BONE_PARENT = sk.PARENTS[sk.BONES]
 _I3 = np.eye(3)
@@ -81,8 +82,9 @@ class Weights:
     w_zv          -- zero-velocity weight (paper: 0.5)
     sigma_tie_m   -- over a locked step, the root's displacement against the change of the observed
                      root-to-foot vector (the body's depth tied to the planted foot; 0: off; Huber).
-                     Synthetic novel / test two-stage PA-MPJPE 43.2 / 43.3 -> 42.7 / 42.8 mm,
-                     skate 2.90 / 3.27 -> 2.78 / 3.26 (docs/recon.md)
+                     Only where the 3D foot is within TIE_GATE_M of the window's. After the
+                     merge with torso / feet: novel / test two-stage PA-MPJPE 43.6 / 43.3 ->
+                     43.3 / 42.8 mm, skate 4.07 / 2.60 -> 3.73 / 2.49 (docs/recon.md)
     sigma_pen_m   -- no foot point below the floor
     sigma_bend    -- the torso's bending prior, radians per joint: the change of direction at
                      Spine and at Chest along MidHip-Spine-Chest-Neck (an elastic rod's
@@ -386,6 +388,10 @@ def _contact_terms(x: np.ndarray, pb: Problem) -> list[Term]:
         t = t + 1
         k = FOOT[f]
         ok = pb.mask3d[t, k] & pb.mask3d[t - 1, k] & pb.mask3d[t, root] & pb.mask3d[t - 1, root]
+        # Only where the 3D foot is the window's foot: a mislabelled or lost 3D foot (the real
+        # take's cam02, mirrored frames) would carry the body with another foot's swing.
+        seen = (pb.obs3d_m[t - 1, k] - pb.obs3d_m[t - 1, root]) - (x[t - 1, k] - x[t - 1, root])
+        ok &= np.linalg.norm(seen, axis=-1) < TIE_GATE_M
         t, f, k = t[ok], f[ok], k[ok]
         if len(t):
             rt = np.full(len(t), root)
@@ -436,6 +442,7 @@ def _full(jac):
 
 
 _LOWER = np.array([(i, j) for i in range(3) for j in range(3) if i >= j])
+_LOWER_FLAT = _LOWER[:, 0] * 3 + _LOWER[:, 1]          # the same entries of a flattened 3x3 block
 _CONST_CACHE: dict = {}
 
 
@@ -497,9 +504,7 @@ def _plan(ts: list, n: int, size: int):
 def _const_hessian(tm: Term, n: int, size: int) -> np.ndarray:
     key = tm.const + (n,)
     if key not in _CONST_CACHE:
-        index = _hessian_index(tm, n)
-        i = np.concatenate([ix for _, _, ix, _ in index])
-        _CONST_CACHE[key] = np.bincount(i, np.concatenate(_pair_values(tm, index)), minlength=size)
+        _CONST_CACHE[key] = np.bincount(*_hessian_entries(tm, n), minlength=size)
     return key
 
 
@@ -513,9 +518,15 @@ def _pair_values(tm: Term, pairs) -> list:
             v = np.repeat(ja * jb, 3)
         else:
             blk = np.einsum("nmi,nmj->nij", _full(ja), _full(jb))
-            v = blk[:, _LOWER[:, 0], _LOWER[:, 1]] if pick == "lower" else blk
+            v = blk.reshape(-1, 9)[:, _LOWER_FLAT] if pick == "lower" else blk
         val.append(np.ravel(v))
     return val
+
+
+def _hessian_entries(tm: Term, n: int):
+    """Flat banded indices and values of J^T J for one term (built anew: no cache)."""
+    index = _hessian_index(tm, n)
+    return np.concatenate([ix for _, _, ix, _ in index]), np.concatenate(_pair_values(tm, index))
 
 
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):

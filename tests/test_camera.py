@@ -72,6 +72,45 @@ def test_video_paced_at_another_rate(pose):
         VideoSource(str(TAIJI), pace_fps=-1.0)
 
 
+def test_a_late_paced_video_skips_what_it_had_no_time_for(pose):
+    """skip_late: a source that falls more than a period behind grabs past the frames its
+    schedule has passed (counted as skipped) instead of reading every one late."""
+    class Slow(VideoSource):
+        def estimate(self, image):
+            time.sleep(0.12)                          # pose takes ~3.6 periods at 30 fps
+            return super().estimate(image)
+    src = Slow(str(need(TAIJI)), max_frames=30, estimator=pose, pace_fps=30.0, skip_late=True)
+    src.setup()
+    idx = [f.frame for f in src.frames()]
+    assert idx[0] == 0 and idx[-1] <= 29 and len(idx) < 15
+    assert src.counters["skipped"] == idx[-1] + 1 - len(idx) > 0 and src.counters["late"] > 0
+    assert all(b > a for a, b in zip(idx, idx[1:]))
+
+
+def test_model_auto_runs_lite_for_a_second_after_a_late_frame():
+    """model auto: full on time; once the paced source reads a frame late, the lite landmark
+    model for the next second (counted as lite_frames); `light` picks the lite session."""
+    auto = BlazePose("auto")
+    class Slow(VideoSource):
+        def estimate(self, image):
+            if self.counters["frames"] == 2:
+                time.sleep(0.1)                       # one slow frame: the next one is late
+            return super().estimate(image)
+    src = Slow(str(need(TAIJI)), max_frames=8, estimator=auto, pace_fps=30.0)
+    src.setup()
+    frames = list(src.frames())
+    assert src.counters["late"] >= 1 and 1 <= src.counters["lite_frames"] <= 5
+    image = cv2.VideoCapture(str(TAIJI)).read()[1]
+    cam = frames[0].camera
+    auto.reset()
+    auto.light = False
+    full = auto(image, cam).keypoints2d
+    auto.reset()
+    auto.light = True
+    lite = auto(image, cam).keypoints2d
+    assert not np.array_equal(full, lite) and np.abs(full[:, :2] - lite[:, :2]).mean() < 30
+
+
 def test_missing_and_corrupt_video_raise_source_error(tmp_path):
     with pytest.raises(SourceError, match="not found"):
         VideoSource.from_spec(str(tmp_path / "nope.mp4"))

@@ -68,12 +68,13 @@ def test_a_bent_spine_is_reconstructed_bent():
     upper = [INDEX[n] for n in ("Neck", "RShoulder", "LShoulder", "Nose")]
     # The shoulders and neck follow the bend; a rigid trunk leaves them centimetres off
     # (measured: 1.7 against 3.0 cm; all joints 1.9 against 5.7 cm on the torso branch alone,
-    # 1.9 against 3.7 cm once the root tie and lock onset of the other issue-10 work merged).
+    # 1.8 against 2.9 and 1.9 against 3.7 cm once the root tie and lock onset of the other
+    # issue-10 work merged).
     assert err[:, upper].mean() < 0.025 and err[:, upper].mean() < 0.7 * err_stiff[:, upper].mean()
     assert err.mean() < 0.7 * err_stiff.mean()
     tilt, tilt_true, tilt_stiff = (_axis_tilt_deg(p[late]) for p in (bent, truth, stiff))
     assert tilt_true.mean() > 20
-    # measured: 17.8 degrees of the true 21.9 (sigma_bend 0.2 rad; 0.1: 12.4, 0.3: 20.0), stiff 8.5
+    # measured: 17.9 degrees of the true 21.9 (sigma_bend 0.2 rad; 0.1: 12.9, 0.3: 20.0), stiff 10.1
     assert tilt.mean() > 0.75 * tilt_true.mean() and tilt_stiff.mean() < 0.5 * tilt_true.mean()
     # The emitted rotations bend at Spine and at Chest, and reproduce the joints by FK.
     g = out[-1]
@@ -104,3 +105,13 @@ def test_torso_lengths_split_the_measured_trunk():
     p = sk.rest_pose(v)
     assert abs(np.linalg.norm(p[INDEX["Neck"]] - p[sk.ROOT]) - 0.55) < 0.01
     assert abs(np.linalg.norm(p[INDEX["LShoulder"]] - p[INDEX["Neck"]]) - 0.2) < 0.01
+
+
+def test_parts_bench_runs(capsys):
+    """bench/recon_parts.py (what the torso costs, docs/recon.md) still runs against the solver."""
+    import runpy
+    from pathlib import Path
+    mod = runpy.run_path(str(Path(__file__).resolve().parents[1] / "bench" / "recon_parts.py"))
+    assert mod["main"](["--frames", "4", "--repeat", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "torso bending term" in out and "band 150" in out
