@@ -16,7 +16,9 @@ chain on each. Per run it prints:
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -68,6 +70,15 @@ def crossing(rng, occlude=(45, 75), frames=150) -> list[list[np.ndarray]]:
         out.append(people)
     return out
 
+
+def write_openpose(folder, seq) -> None:
+    """seq[f] = the frame's people, (25, 3) BODY_25 each -> an OpenPose JSON folder (version 1.3)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for f, people in enumerate(seq):
+        doc = {"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": p.ravel().tolist()}
+                                          for p in people]}
+        (folder / f"take_{f:06d}_keypoints.json").write_text(json.dumps(doc))
 
 def hips_x(kp):
     return kp[INDEX["MidHip"], 0]

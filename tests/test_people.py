@@ -13,7 +13,7 @@ import pytest
 from planted.nodes.base import Node
 from planted.nodes.openpose_source import OpenPoseSource
 from planted.nodes.vmc import VmcDecoder
-from planted.offline.eval_tracking import crossing, hips_x, person
+from planted.offline.eval_tracking import crossing, hips_x, person, write_openpose
 from planted.stream import graphs
 from planted.stream.messages import Frame, decode, encode
 from planted.stream.people import PerTrack, pack, unpack
@@ -80,19 +80,12 @@ def test_per_track_keeps_one_node_per_track_and_merges_in_order():
     assert 1 not in pt.nodes                                 # track 1 ended at frame 4: flushed, torn down
 
 
-def _write(folder, seq):
-    folder.mkdir(parents=True, exist_ok=True)
-    for f, people in enumerate(seq):
-        doc = {"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": p.ravel().tolist()}
-                                          for p in people]}
-        (folder / f"take_{f:06d}_keypoints.json").write_text(json.dumps(doc))
-
 
 def test_openpose_source_reads_every_person_up_to_n(tmp_path):
     rng = np.random.default_rng(0)
     seq = [[person(400, 300, rng=rng), person(1000, 420, rng=rng), person(1600, 250, rng=rng)]
            for _ in range(10)]
-    _write(tmp_path, seq)
+    write_openpose(tmp_path, seq)
     frames = list(OpenPoseSource(str(tmp_path), people=2, width=1920, height=1080, fast=True).frames())
     assert len(frames) == 10
     for f in frames:
@@ -111,7 +104,7 @@ def test_openpose_two_people_cross_without_identity_switch(tmp_path, seed):
     """A walks right, B (nearer) walks left in front of A at frame 60 and leaves; both are
     captured, each slot keeps its person: A's hips at 300 + 10 f, B's at 1900 - 25 (f - 20)."""
     rng = np.random.default_rng(seed)
-    _write(tmp_path, crossing(rng, occlude=(0, 0)))
+    write_openpose(tmp_path, crossing(rng, occlude=(0, 0)))
     frames = list(OpenPoseSource(str(tmp_path), people=2, width=1920, height=1080, fast=True).frames())
     who: dict[int, set] = {}
     for i, f in enumerate(frames):
@@ -152,7 +145,7 @@ def _vmc_frames(sock: socket.socket) -> list:
 def test_two_people_end_to_end_through_every_sink(tmp_path):
     rng = np.random.default_rng(0)
     n = 40
-    _write(tmp_path / "op", [[person(500 + 3 * f, 400, 880, rng), person(1400 - 3 * f, 450, 900, rng)]
+    write_openpose(tmp_path / "op", [[person(500 + 3 * f, 400, 880, rng), person(1400 - 3 * f, 450, 900, rng)]
                              for f in range(n)])
     out = tmp_path / "out"
     a, b = _free_port_pair()
@@ -243,7 +236,7 @@ def test_camera_front_end_finds_two_people_and_keeps_them(tmp_path):
 def test_cli_people_option(tmp_path, capsys):
     from planted.cli.main import main
     rng = np.random.default_rng(2)
-    _write(tmp_path / "op", [[person(500, 400, rng=rng), person(1400, 450, rng=rng)] for _ in range(12)])
+    write_openpose(tmp_path / "op", [[person(500, 400, rng=rng), person(1400, 450, rng=rng)] for _ in range(12)])
     out = tmp_path / "out"
     out.mkdir()                                   # bvh: the folder must exist, as with one person
     assert main(["run", "--source", f"openpose:{tmp_path / 'op'}", "--people", "2", "--fast", "--mode",

@@ -1,11 +1,10 @@
 """Tracks and the performer (nodes/tracking.py) on synthetic people: crossings, a 1 s occlusion,
 re-identification, a bystander first, and the same through the openpose:DIR source."""
-import json
 
 import numpy as np
 import pytest
 
-from planted.offline.eval_tracking import FPS, crossing, hips_x, person
+from planted.offline.eval_tracking import FPS, crossing, hips_x, person, write_openpose
 from planted.nodes.openpose_source import OpenPoseSource
 from planted.nodes.tracking import Performer, Tracker, plan_performer, plan_states
 from planted.stream.messages import check_meta
@@ -70,17 +69,11 @@ def test_offline_plan_skips_a_bystander_alone_at_the_start():
     assert len(set(want[10:])) == 1 and want[10] == ids[10][1]
 
 
-def _write(tmp_path, seq):
-    for f, people in enumerate(seq):
-        doc = {"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": p.ravel().tolist()}
-                                          for p in people]}
-        (tmp_path / f"take_{f:06d}_keypoints.json").write_text(json.dumps(doc))
-
 
 def test_openpose_source_crossing_with_occlusion(tmp_path):
     rng = np.random.default_rng(2)
     seq = crossing(rng)
-    _write(tmp_path, seq)
+    write_openpose(tmp_path, seq)
     src = OpenPoseSource(str(tmp_path), fps=FPS, layout="BODY_25", width=1920, height=1080, fast=True)
     fr = list(src.frames())
     states = [f.meta["tracking"] for f in fr]
@@ -103,7 +96,7 @@ def test_openpose_source_first_frames_without_the_main_person(tmp_path):
     rng = np.random.default_rng(3)
     seq = [[person(100, 250, rng=rng)] + ([person(800 + 3 * f, 500, rng=rng)] if f >= 15 else [])
            for f in range(100)]
-    _write(tmp_path, seq)
+    write_openpose(tmp_path, seq)
     fr = list(OpenPoseSource(str(tmp_path), fps=FPS, layout="BODY_25", fast=True).frames())
     assert [f.meta["tracking"] for f in fr[:15]] == ["none"] * 15
     assert all(not f["keypoints2d"][:, 2].any() for f in fr[:15])
@@ -150,7 +143,7 @@ def test_tracking_meta_travels_through_jsonl_and_mcap(tmp_path):
     rng = np.random.default_rng(4)
     d = tmp_path / "op"
     d.mkdir()
-    _write(d, crossing(rng, frames=80))
+    write_openpose(d, crossing(rng, frames=80))
     fr = list(OpenPoseSource(str(d), fps=FPS, layout="BODY_25", fast=True).frames())
     want = [(f.meta["tracking"], f.meta["track"]) for f in fr]
     for sink, source, name in ((JsonlSink, JsonlSource, "t.jsonl"), (McapSink, McapSource, "t.mcap")):
