@@ -65,6 +65,7 @@ class Node:
 class Source(Node):
     """A node with no input. `fast` means as fast as possible (lossless replay)."""
     fast: bool = False
+    start_at_ns: int = 0      # the runtime's: a live restart resumes at the present, not at frame 0
 
     def frames(self) -> Iterator[Frame]:
         raise NotImplementedError

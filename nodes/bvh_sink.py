@@ -60,11 +60,15 @@ def skeleton_arrays(frame):
     if joints is None or joints.ndim != 2 or joints.shape[1] != 3:
         return None
     names = list(frame.meta.get("joint_names") or sk.NAMES[:len(joints)])
-    if len(names) != len(joints) or not set(BODY_25) <= set(names):
+    if len(names) != len(joints):
         return None
     joints = np.asarray(joints, np.float64)
     rot = frame.get("rotations")
     rot = None if rot is None or rot.shape[0] != len(names) else np.asarray(rot, np.float64)
+    if tuple(names) == sk.NAMES:               # the reconstruction's own order: every live frame
+        return joints, rot
+    if not set(BODY_25) <= set(names):
+        return None
     if not set(sk.NAMES) <= set(names):
         return sk.complete_torso(joints[[names.index(n) for n in BODY_25]]), None
     order = [names.index(n) for n in sk.NAMES]

@@ -249,7 +249,7 @@ class VideoSource(PoseSource):
         start = time.monotonic_ns()
         i = 0
         light_until = -1
-        late_ns = getattr(self, "start_at_ns", 0)     # a live restart: resume at the present
+        late_ns = self.start_at_ns     # a live restart: resume at the present
         if late_ns and not self.fast:
             i = round(late_ns / period_ns)
             self.cap.set(cv2.CAP_PROP_POS_FRAMES, i)

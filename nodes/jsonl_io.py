@@ -309,7 +309,7 @@ class JsonlSource(Source):
         except OSError as e:
             raise SourceError(f"jsonl: cannot open {self.path}: {e.strerror}") from None
         return paced(by_frame(self._read(fh), self.people, self.counters), self.fast,
-                     start_ns=getattr(self, "start_at_ns", 0))
+                     start_ns=self.start_at_ns)
 
     def _read(self, fh) -> Iterator[Frame]:
         source = f"jsonl:{self.path}"

@@ -168,7 +168,7 @@ class McapSource(Source):
         parts = self._parts()
         topic = self.topic if self.topic is not None else self._pick_topic(parts)
         return paced(by_frame(self._read(topic, parts), self.people, self.counters), self.fast,
-                     start_ns=getattr(self, "start_at_ns", 0))
+                     start_ns=self.start_at_ns)
 
     def _read(self, topic: str, parts: list[Path]) -> Iterator[Frame]:
         self.reports = [ReadReport(str(p)) for p in parts]

@@ -292,7 +292,7 @@ class OpenPoseSource(Source):
         if self.people > 1:
             self.tracks = len(totals)
             yield from paced(self._people_frames(files, read, ids, totals, tracker, layout, source),
-                             self.fast, start_ns=getattr(self, "start_at_ns", 0))
+                             self.fast, start_ns=self.start_at_ns)
             return
         want = plan_performer(ids, totals, self.person)
         states = plan_states(ids, want)
@@ -316,7 +316,7 @@ class OpenPoseSource(Source):
                 self.counters[f"tracking_{state}"] += 1
                 yield Frame(frame=i, t_ns=round(i * 1e9 / self.fps), source=source, camera=self.camera,
                             arrays={"keypoints2d": kp}, meta=meta)
-        yield from paced(gen(), self.fast, start_ns=getattr(self, "start_at_ns", 0))
+        yield from paced(gen(), self.fast, start_ns=self.start_at_ns)
 
     def _people_frames(self, files, read, ids, totals, tracker, layout, source) -> Iterator[Frame]:
         """--people N: one people frame per file, up to N tracks, each alive from its first to

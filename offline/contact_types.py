@@ -21,19 +21,6 @@ from planted.stream.layout import FOOT_POINT_INDEX
 from .eval_contacts import average_precision
 
 
-def take_contacts(obs, clean, model: Path | None, variant: str, **node_params) -> tuple[np.ndarray, np.ndarray]:
-    """(F, 4) states and probabilities of ContactNode over one cleaned take."""
-    from planted.nodes.contacts import ContactNode
-    from .eval_recon import _frames
-    node = ContactNode(variant=variant, model=str(model) if model else None, **node_params)
-    node.setup()
-    out = []
-    for f in _frames(obs, clean[0], clean[1]):
-        out += node.process(f)
-    out += node.flush()
-    return np.array([g["contact_state"] for g in out], bool), np.array([g["contacts"] for g in out], np.float32)
-
-
 def scores(y: np.ndarray, state: np.ndarray, p: np.ndarray, vis: np.ndarray) -> dict:
     """(N, 4) labels, states, probabilities, visibility -> AP, recall, precision, F1, p=0.5 share."""
     y, s, p = y[vis], state[vis], p[vis]
@@ -49,17 +36,17 @@ def evaluate(split: str, per_type: int, max_frames: int, models: list[tuple], se
     """{type: {model name: scores}} over per_type takes of each motion type. models: (name,
     ONNX path or None, variant[, ContactNode params])."""
     from . import synth
-    from .eval_recon import MOTION_TYPES, make_obs, motion_type, run_cleanup, select_clips
+    from .eval_recon import MOTION_TYPES, make_obs, motion_type, run_cleanup, run_contacts, select_clips
     acc: dict = {}
     for clip, cam in select_clips(synth.split_lists()[split], None, per_type):
-        if types and motion_type(clip) not in types:
+        kind = motion_type(clip)
+        if types and kind not in types:
             continue
         obs = make_obs(clip, seed, max_frames, cam)
         clean = run_cleanup(obs)[:2]
         vis = obs.take.visible[:, FOOT_POINT_INDEX]
-        kind = motion_type(clip)
         for name, path, variant, *kw in models:
-            st, p = take_contacts(obs, clean, path, variant, **(kw[0] if kw else {}))
+            st, p = run_contacts(obs, *clean, variant, path, **(kw[0] if kw else {}))
             a = acc.setdefault(kind, {}).setdefault(name, [[], [], [], []])
             for lst, v in zip(a, (obs.contacts, st, p, vis)):
                 lst.append(v)

@@ -154,9 +154,11 @@ def run_cleanup(obs: Obs):
 CONTACT_MODELS: dict = {}     # variant -> ONNX file (`--contact-model`); default models/contact_<variant>.onnx
 
 
-def run_contacts(obs: Obs, kp2d, kp3d, variant: str = "causal"):
+def run_contacts(obs: Obs, kp2d, kp3d, variant: str = "causal", model=None, **node_params):
+    """(F, 4) states and probabilities of ContactNode over one take; model: an ONNX file
+    (default: `--contact-model`'s, else the shipped one)."""
     from planted.nodes.contacts import ContactNode
-    node = ContactNode(variant=variant, model=CONTACT_MODELS.get(variant))
+    node = ContactNode(variant=variant, model=str(model) if model else CONTACT_MODELS.get(variant), **node_params)
     node.setup()
     out = []
     for f in _frames(obs, kp2d, kp3d):
@@ -556,9 +558,9 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def _recon_params(items: list[str]) -> dict:
     """["sigma_tie_m=0", "stage2=false"] -> ReconNode keyword arguments (names checked)."""
-    import ast
     import dataclasses
     from planted.nodes.recon import ReconNode
+    from planted.stream.graphs import parse_value
     from planted.stream.errors import ConfigError
     names = {f.name for f in dataclasses.fields(ReconNode.Options)}
     out = {}
@@ -567,10 +569,7 @@ def _recon_params(items: list[str]) -> dict:
         if not sep or key not in names:
             raise ConfigError(f"eval recon: --param {item!r}: want KEY=VALUE with KEY a recon option")
         low = value.lower()
-        try:
-            out[key] = {"true": True, "false": False}[low] if low in ("true", "false") else ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
+        out[key] = parse_value(low if low in ("true", "false") else value)     # as `planted run --param`
     return out
 
 

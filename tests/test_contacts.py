@@ -236,7 +236,7 @@ def test_dash_contacts_recall_on_a_short_clip():
     clip = next(c for c in synth.split_lists()["test"] if c.content == "dash")
     obs = E.make_obs(clip, 0, 150)
     clean = E.run_cleanup(obs)[:2]
-    states, p = contact_types.take_contacts(obs, clean, None, "causal")
+    states, p = E.run_contacts(obs, *clean, "causal")
     s = contact_types.scores(obs.contacts, states, p, obs.take.visible[:, FOOT_POINT_INDEX])
     assert s["frames"] > 50, s
     assert s["recall"] > 0.7 and s["precision"] > 0.6 and s["ap"] > 0.75, s
