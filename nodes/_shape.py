@@ -18,8 +18,9 @@ import numpy as np
 
 from planted.kinematics import skeleton as sk
 
-_MIRROR = np.array([sk.INDEX.get(("R" + n[1:]) if n[0] == "L" else ("L" + n[1:]) if n[0] == "R" else n, i)
-                    for i, n in enumerate(sk.NAMES)])
+from ._unflip import mirror_index
+
+_MIRROR = mirror_index(sk.NAMES)
 _OBS_PARENT = np.where(sk.OBS_PARENTS < 0, np.arange(sk.J), sk.OBS_PARENTS)
 
 

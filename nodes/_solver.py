@@ -206,18 +206,24 @@ def _eye(s, n):
 
 
 _EYES: dict = {}
-_PAIR_LENGTHS: dict = {}
+_LENGTH_CONSTS: dict = {}
+# The trunk held from 2D alone: hips to shoulders, straight and crossed.
+_TRUNK_A = np.array([INDEX[n] for n in ("LHip", "RHip", "LHip", "RHip")])
+_TRUNK_B = np.array([INDEX[n] for n in ("LShoulder", "RShoulder", "RShoulder", "LShoulder")])
 
 
-def _pair_lengths(lengths_m: np.ndarray) -> np.ndarray:
-    """sk.branch_pairs' rest distances, cached by the lengths (held after shape_s)."""
+def _length_consts(lengths_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sk.branch_pairs' rest distances, the rest pose's _TRUNK_A-_TRUNK_B distances), cached
+    by the lengths (held after shape_s)."""
     key = np.asarray(lengths_m, np.float64).tobytes()
-    pd = _PAIR_LENGTHS.get(key)
-    if pd is None:
-        if len(_PAIR_LENGTHS) > 64:
-            _PAIR_LENGTHS.clear()
-        pd = _PAIR_LENGTHS[key] = sk.branch_pairs(lengths_m)[1]
-    return pd
+    c = _LENGTH_CONSTS.get(key)
+    if c is None:
+        if len(_LENGTH_CONSTS) > 64:
+            _LENGTH_CONSTS.clear()
+        rest = sk.rest_pose(lengths_m)
+        c = _LENGTH_CONSTS[key] = (sk.branch_pairs(lengths_m)[1],
+                                   np.linalg.norm(rest[_TRUNK_A] - rest[_TRUNK_B], axis=-1))
+    return c
 _WINDOWS: dict = {}
 
 
@@ -228,7 +234,6 @@ def _window(W: int) -> dict:
         tt, kk = np.meshgrid(np.arange(W), np.arange(J), indexing="ij")
         pairs = sk.branch_pairs(sk.DEFAULT_LENGTHS_M)[0]
         c = _WINDOWS[W] = dict(
-            tt=tt, kk=kk,
             bone=(np.repeat(np.arange(W), len(_BONE_CHILD)), np.tile(_BONE_CHILD, W), np.tile(_BONE_PARENT, W)),
             pair=(np.repeat(np.arange(W), len(pairs)), np.tile(pairs[:, 0], W), np.tile(pairs[:, 1], W)),
             acc=[_base(tt[1:-1].ravel() + d, kk[1:-1].ravel()) for d in (-1, 0, 1)],
@@ -268,7 +273,6 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
     """All cost terms at x (W, J, 3) for stage 1 or 2."""
     w, W, out = pb.weights, pb.W, []
     win = _window(W)
-    tt, kk = win["tt"], win["kk"]
     if pb.cam is not None:
         t, k = np.nonzero((pb.conf2d > 0) & (x[:, :, 2] > 0.05))
         if len(t):
@@ -303,7 +307,7 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
             out.append(Term(r * h[:, None], [(_base(t, k), _eye(h / w.sigma_3d_m, len(t)))]))
     tb, ch, pa = win["bone"]
     out.append(_dist_term(x, tb, ch, pa, np.tile(pb.lengths_m[_BONE_CHILD], W), w.sigma_bone_m, ("bone", W)))
-    pd = _pair_lengths(pb.lengths_m)
+    pd = _length_consts(pb.lengths_m)[0]
     tp, p0, p1 = win["pair"]
     out.append(_dist_term(x, tp, p0, p1, np.tile(pd, W), w.sigma_bone_m, ("pair", W)))
     if W >= 3:
@@ -358,13 +362,9 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
     if w.sigma_trunk_2d_m > 0:
         t2 = np.flatnonzero(~pb.mask3d.any(axis=1))
         if len(t2):
-            rest = sk.rest_pose(pb.lengths_m)
-            a = np.array([INDEX[n] for n in ("LHip", "RHip", "LHip", "RHip")])
-            b = np.array([INDEX[n] for n in ("LShoulder", "RShoulder", "RShoulder", "LShoulder")])
-            d = np.linalg.norm(rest[a] - rest[b], axis=-1)
-            tt2 = np.repeat(t2, 4)
-            out.append(_dist_term(x, tt2, np.tile(a, len(t2)), np.tile(b, len(t2)), np.tile(d, len(t2)),
-                                  w.sigma_trunk_2d_m))
+            d = _length_consts(pb.lengths_m)[1]
+            out.append(_dist_term(x, np.repeat(t2, 4), np.tile(_TRUNK_A, len(t2)), np.tile(_TRUNK_B, len(t2)),
+                                  np.tile(d, len(t2)), w.sigma_trunk_2d_m))
     if stage >= 2:
         out += _contact_terms(x, pb)
     return out

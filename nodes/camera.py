@@ -249,6 +249,7 @@ class VideoSource(PoseSource):
         start = time.monotonic_ns()
         i = 0
         light_until = -1
+        auto = getattr(self.pose, "landmark_lite", None) is not None     # model=auto (fixed at setup)
         late_ns = self.start_at_ns     # a live restart: resume at the present
         if late_ns and not self.fast:
             i = round(late_ns / period_ns)
@@ -278,7 +279,7 @@ class VideoSource(PoseSource):
                     i, image = got
                     t_ns = round(i * period_ns)
                 decode_ms = (time.monotonic_ns() - t0) / 1e6
-                if getattr(self.pose, "landmark_lite", None) is not None:
+                if auto:
                     self.pose.light = i < light_until
                     if self.pose.light:
                         self.counters["lite_frames"] += 1
