@@ -21,13 +21,18 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import traceback
 
 
 def enabled() -> bool:
-    """Linux only: elsewhere (macOS) fork without exec is unsafe with some system libraries."""
-    return os.environ.get("PLANTED_FORK", "1") != "0" and sys.platform.startswith("linux")
+    """Linux only (elsewhere, macOS, fork without exec is unsafe with some system libraries),
+    and only while this process runs no other Python thread: one holding a lock at the fork
+    (logging, an import, another run's node thread in the same process, as in a test session)
+    would leave the child waiting on it forever."""
+    return (os.environ.get("PLANTED_FORK", "1") != "0" and sys.platform.startswith("linux")
+            and threading.active_count() == 1)
 
 
 def _reset_logging() -> None:
