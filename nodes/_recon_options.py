@@ -36,10 +36,11 @@ class _ReconCore:
     relock_frames: int = option(6, "after a release, no re-lock of that point for this long", "frames")
     lock_unseen: bool = option(True, "a lock may start on an unseen (occluded, outside) foot point when "
                                      "its contact state says so")
-    lock_onset: bool = option(False, "a lock whose foot point hardly moved since the frame before is held to that "
-                                     "frame too (a dash's 2-frame stance found on its 2nd frame)")
+    lock_onset: bool = option(True, "a lock whose foot point hardly moved since the frame before is held to that "
+                                    "frame too (a dash's 2-frame stance found on its 2nd frame)")
     onset_radius_m: float = option(0.05, "lock_onset: 'hardly moved' is less than this in the image, at its depth", "m")
-    prob_span: float = option(0.35, "lock strength ramps from p = 0.5 to 0.5 + prob_span (0: the state alone)")
+    prob_span: float = option(0.0, "lock strength ramps from p = 0.5 to 0.5 + prob_span (0: the state alone: a "
+                                   "partial lock hardly holds a run's 2-4-frame stance)")
     contact_threshold: float = option(0.5, "probability threshold when only contacts (no contact_state) arrive")
     zv_space: str = option("world", "zero velocity in 3D (world) or in the image (the paper's 2D variant)",
                            choices=("world", "image"))

@@ -126,11 +126,11 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  kp3d: str = "auto", camera_height_m: float | None = None,
                  camera_pitch_deg: float | None = None, shape_s: float = 2.0, refine_s: float = 10.0,
                  body_scale: float = 1.0, contact_threshold: float = 0.5, reset_gap_s: float = 1.0,
-                 stage1_frames: int = 4, floor_terms: str = "auto", prob_span: float = 0.35,
+                 stage1_frames: int = 4, floor_terms: str = "auto", prob_span: float = 0.0,
                  relock_frames: int = 6, lock_wait: int = 0, lock_speed_m: float = 0.0,
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
-                 foot_lift: bool = True, lock_onset: bool = False, onset_radius_m: float = 0.05,
+                 foot_lift: bool = True, lock_onset: bool = True, onset_radius_m: float = 0.05,
                  **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}

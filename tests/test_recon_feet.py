@@ -75,11 +75,11 @@ def test_floor_under_a_run(run_scores):
     contact sit on it within 4 cm (median). Without the foot lift (the body's depth along the
     camera's rays wanders by several per cent on a run, so its planted feet float by camera
     height x that error) they are 4.1 cm off on these 90 frames (the test split's runs: 10 cm,
-    docs/recon.md), 3.0 with it; the lift moves only the emitted body along the floor normal,
+    docs/recon.md), 3.3 with it (3.0 before locks were held from the onset); the lift moves only the emitted body along the floor normal,
     so the pose and the foot speed along the floor are the same with and without it."""
     s, off = run_scores["estimated"], run_scores["no-lift"]
     assert s["pitch"] < 5.0, s
-    assert s["foot_h"] < 0.04 and s["foot_h"] < 0.8 * off["foot_h"], (s, off)
+    assert s["foot_h"] < 0.04 and s["foot_h"] < 0.85 * off["foot_h"], (s, off)
     assert s["skate"] < 0.006, s
     assert abs(s["pa"] - off["pa"]) < 1e-6 and abs(s["skate"] - off["skate"]) < 1e-6, (s, off)
 
@@ -152,9 +152,11 @@ def test_runs_per_motion_type_cover_every_type():
 def test_lock_onset_plants_a_dash():
     """A dash (test split, predicted contacts): its 2-3-frame stances are found a frame late, so
     a plain lock lasts one frame and the zero-velocity term (t-1 and t) never acts;
-    `lock_onset` holds a lock's first frame to the frame before it and lowers the skate."""
+    `lock_onset` (default on) holds a lock's first frame to the frame before it, and full
+    locks from the state (`prob_span` 0) hold the short stance: the skate falls well below
+    the old defaults' (onset off, the probability ramp over 0.35)."""
     obs, clean = _take("dash", 99)
     states = E.run_contacts(obs, clean[0], clean[1])
-    off = _score(obs, E.run_recon(obs, clean[0], clean[1], states))
-    on = _score(obs, E.run_recon(obs, clean[0], clean[1], states, lock_onset=True))
-    assert on["skate"] < 0.85 * off["skate"], (off, on)
+    off = _score(obs, E.run_recon(obs, clean[0], clean[1], states, lock_onset=False, prob_span=0.35))
+    on = _score(obs, E.run_recon(obs, clean[0], clean[1], states))
+    assert on["skate"] < 0.75 * off["skate"], (off, on)
