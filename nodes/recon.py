@@ -195,8 +195,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         lock = np.array([r.lock for r in rows])
         zv = np.zeros((W, 4))
         zv[1:] = np.minimum(lock[1:], lock[:-1])
+        emit_foot = lock * emitted[:, None]
         if self.lock_onset and cam is not None and W > 1:
-            zv[1:] = np.where(self._late_onset(lock, cam), lock[1:], zv[1:])
+            onset = self._late_onset(lock, cam)
+            zv[1:] = np.where(onset, lock[1:], zv[1:])
+            # The frame before is shown already: hold its foot point as a locked emitted one
+            # (1 mm, not 2 cm), so that the new frame comes to it; else both met halfway in the
+            # window and the shown foot still slid (dash skate 14.6 -> 12.9 mm/frame, test).
+            emit_foot[:-1] = np.where(onset & emitted[:-1, None], np.maximum(emit_foot[:-1], lock[1:]), emit_foot[:-1])
         trusted = self.floor.source in ("options", "depth") or self.floor_terms == "on"
         use_floor = (self.floor.known and self.foot_lock != "never" and self.floor_terms != "off"
                      and (trusted or self.foot_lock == "ground"))
@@ -207,7 +213,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             obs3d_m=np.array([r.obs3d for r in rows]), mask3d=np.array([r.mask3d for r in rows]),
             rel3d=rel3d, lengths_m=self.lengths.value,
             emit_m=np.array([r.emit_cam if r.emitted else np.zeros((sk.J, 3)) for r in rows]),
-            emitted=emitted, emit_foot=lock * emitted[:, None], zv=zv,
+            emitted=emitted, emit_foot=emit_foot, zv=zv,
             floor=lock * use_floor,         # never / ground: every lock is 0, so are these
             plane=self.floor.plane, penetration=use_floor, zv_image=self.zv_image,
             weights=self.weights)
