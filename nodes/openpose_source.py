@@ -300,23 +300,25 @@ class OpenPoseSource(Source):
 
         def gen():
             for i, (path, (people, bad), w, state) in enumerate(zip(files, read, want, states)):
-                kp = empty_keypoints()
-                meta = {"file": path.name, "people": 0, "detector_layout": layout,
-                        "tracking": state, "track": w}
-                if people is None:
-                    self.reject(str(path), bad[0])
-                    meta["rejected"] = True
-                else:
-                    for why in bad:
-                        self.reject(str(path), why)
-                    meta["people"] = len(people)
-                    if w in ids[i]:
-                        k = ids[i].index(w)
-                        kp = to_body25(people[k], layout) if layout != "BODY_25" else people[k]
+                meta, people = self._file_meta(path, people, bad, layout)
+                meta.update(tracking=state, track=w)
+                kp = _body25(people, ids[i].index(w) if w in ids[i] else None, layout)
                 self.counters[f"tracking_{state}"] += 1
                 yield Frame(frame=i, t_ns=round(i * 1e9 / self.fps), source=source, camera=self.camera,
                             arrays={"keypoints2d": kp}, meta=meta)
         yield from paced(gen(), self.fast, start_ns=self.start_at_ns)
+
+    def _file_meta(self, path, people, bad, layout) -> tuple[dict, list]:
+        """One file's frame meta, its rejections reported and counted; (meta, people or [])."""
+        meta = {"file": path.name, "people": 0, "detector_layout": layout}
+        if people is None:
+            self.reject(str(path), bad[0])
+            meta["rejected"] = True
+            return meta, []
+        for why in bad:
+            self.reject(str(path), why)
+        meta["people"] = len(people)
+        return meta, people
 
     def _people_frames(self, files, read, ids, totals, tracker, layout, source) -> Iterator[Frame]:
         """--people N: one people frame per file, up to N tracks, each alive from its first to
@@ -328,24 +330,21 @@ class OpenPoseSource(Source):
                     last[t] = f
         crowd = Crowd(tracker, self.people, rank=totals)
         for i, (path, (people, bad)) in enumerate(zip(files, read)):
-            meta = {"file": path.name, "people": 0, "detector_layout": layout}
-            if people is None:
-                self.reject(str(path), bad[0])
-                meta["rejected"] = True
-                people = []
-            else:
-                for why in bad:
-                    self.reject(str(path), why)
-                meta["people"] = len(people)
+            meta, people = self._file_meta(path, people, bad, layout)
             alive = {t for t, end in last.items() if end >= i and t not in crowd.given_up}
             alive = {t for t in alive if t in ids[i] or t in crowd.slots}
             persons = []
             for slot, track, k, state in crowd.assign(ids[i], people, alive):
-                kp = empty_keypoints()
-                if k is not None:
-                    kp = to_body25(people[k], layout) if layout != "BODY_25" else people[k]
+                kp = _body25(people, k, layout)
                 self.counters[f"tracking_{state}"] += 1
                 persons.append(Frame(i, 0, arrays={"keypoints2d": kp},
                                      meta={**meta, "tracking": state, "track": track, "slot": slot}))
             base = Frame(frame=i, t_ns=round(i * 1e9 / self.fps), source=source, camera=self.camera, meta=meta)
             yield pack(base, persons)
+
+
+def _body25(people: list, k: int | None, layout: str) -> np.ndarray:
+    """(25, 3) person k of a file in BODY_25 order, or no keypoints when k is None."""
+    if k is None:
+        return empty_keypoints()
+    return to_body25(people[k], layout) if layout != "BODY_25" else people[k]
