@@ -194,7 +194,7 @@ def _drive(args, jobs: list[Job], rows: dict, bar: ProgressBar, out: Path) -> bo
 
 
 def run(args) -> int:
-    from planted.cli.run import parse_params
+    from planted.cli.run import layer_params, parse_params
     if args.workers is not None and args.workers < 1:
         print("planted batch: error: --workers must be at least 1", file=sys.stderr)
         return EXIT_USAGE
@@ -204,9 +204,7 @@ def run(args) -> int:
         print(f"planted batch: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     from planted.nodes.recon import QUALITY
-    params = {node: dict(p) for node, p in QUALITY[args.quality].items()}
-    for node, p in overrides.items():
-        params.setdefault(node, {}).update(p)
+    params = layer_params(QUALITY[args.quality], overrides)
     out = Path(args.out).resolve()
     try:
         out.mkdir(parents=True, exist_ok=True)

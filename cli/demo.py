@@ -56,15 +56,12 @@ def run(args) -> int:
     files = {"video": out / "preview.mp4", "bvh": out / "motion.bvh",
              "mcap": out / "session.mcap", "jsonl": out / "frames.jsonl"}
     sinks = [f"{k}:{v}" for k, v in files.items()] + [f"progress:{total}"]
-    params = {node: dict(p) for node, p in QUALITY[args.quality].items()}
-    if args.frames:
-        params["source"] = {"max_frames": args.frames}
     if args.camera_floor is not None and not args.camera:
         raise ConfigError("--camera-floor needs --camera FILE")
-    if args.camera:
-        from planted.cli.run import camera_params
-        for node, p in camera_params(args.camera, args.camera_floor, "planted.nodes.camera:VideoSource").items():
-            params.setdefault(node, {}).update(p)
+    from planted.cli.run import camera_params, layer_params
+    camera = camera_params(args.camera, args.camera_floor, "planted.nodes.camera:VideoSource") if args.camera else {}
+    params = layer_params(QUALITY[args.quality], {"source": {"max_frames": args.frames}} if args.frames else {},
+                          camera)
     g = graphs.standard_graph(f"video:{video}", sinks, params, people=args.people)
     print(f"demo: {video.name}, {total} frames -> {', '.join(s.partition(':')[0] for s in sinks[:-1])} "
           f"in {out}/ ({args.mode} mode, lossless, {args.quality} quality)", file=sys.stderr, flush=True)

@@ -115,6 +115,15 @@ def parse_params(items: list[str]) -> dict:
     return out
 
 
+def layer_params(*layers: dict) -> dict:
+    """{node: {key: value}} layers merged in rising precedence (a later layer's key wins)."""
+    out: dict = {}
+    for layer in layers:
+        for node, p in layer.items():
+            out.setdefault(node, {}).update(p)
+    return out
+
+
 def build(args) -> graphs.Graph:
     """The graph, with node parameters in rising precedence: the quality mode's, --param,
     then --lag / --foot-lock."""
@@ -156,16 +165,12 @@ def build(args) -> graphs.Graph:
     else:
         if not args.source or not args.sink:
             raise UsageError("need a graph file, or --source SPEC and at least one --sink SPEC")
-        merged = {node: dict(p) for node, p in QUALITY[quality].items()}
-        for node, p in params.items():
-            merged.setdefault(node, {}).update(p)
-        if recon:
-            merged.setdefault("recon", {}).update(recon)
+        camera = {}
         if args.camera:
             from planted.stream.specs import SOURCES, split_spec
             kind, _ = split_spec(args.source, SOURCES, "source")
-            for node, p in camera_params(args.camera, args.camera_floor, SOURCES[kind]).items():
-                merged.setdefault(node, {}).update(p)
+            camera = camera_params(args.camera, args.camera_floor, SOURCES[kind])
+        merged = layer_params(QUALITY[quality], params, {"recon": recon} if recon else {}, camera)
         g = graphs.standard_graph(args.source, args.sink, merged, people=getattr(args, "people", 1))
     if args.transport:
         g.runtime.transport = args.transport
