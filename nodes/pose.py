@@ -223,7 +223,7 @@ class BlazePose:
         """Is this the performer? Anyone when there is none yet; else within the track's gate."""
         if self.performer is None or not self.gate:
             return tracking.box(kp2d) is not None
-        return self.performer.gate(kp2d, self.max_speed / self.fps)
+        return self.performer.gate(tracking.Seen.of(kp2d), self.max_speed / self.fps)
 
     def _ranked(self, rois: list[tuple[Roi, float]], shape: tuple) -> list[Roi]:
         """Detections to try: near the performer's predicted root, nearest first (at most 2);

@@ -106,20 +106,19 @@ class Track:
         """Gate radius in body sizes: max_step per frame elapsed, capped at one body size."""
         return 0.05 + min(max_step * (self.missed + 1), 1.0)
 
-    def distance(self, kp: np.ndarray) -> float:
+    def distance(self, seen: "Seen") -> float:
         """Root distance from the prediction, in body sizes."""
-        return float(np.hypot(*(root_px(kp) - self.predicted()))) / self.size
+        return float(np.hypot(*(seen.root - self.predicted()))) / self.size
 
-    def gate(self, kp: np.ndarray, max_step: float) -> bool:
-        """Could this track's person have moved to kp? (see the module docstring)"""
-        if box(kp) is None:
+    def gate(self, seen: "Seen", max_step: float) -> bool:
+        """Could this track's person have moved to `seen`? (see the module docstring)"""
+        if seen.box is None:
             return False
-        ratio = size_px(kp) / self.size
-        return 1 / 1.5 <= ratio <= 1.5 and self.distance(kp) <= self.step_limit(max_step)
+        ratio = seen.size / self.size
+        return 1 / 1.5 <= ratio <= 1.5 and self.distance(seen) <= self.step_limit(max_step)
 
-    def cost(self, kp: np.ndarray) -> float:
-        b = box(kp)
-        return self.distance(kp) + 0.5 * (1.0 - (iou(self.box, b) if self.box is not None else 0.0))
+    def cost(self, seen: "Seen") -> float:
+        return self.distance(seen) + 0.5 * (1.0 - (iou(self.box, seen.box) if self.box is not None else 0.0))
 
     def update(self, kp: np.ndarray, image_wh=None) -> None:
         r = root_px(kp)
@@ -130,6 +129,20 @@ class Track:
         self.size = 0.7 * self.size + 0.3 * size_px(kp)
         self.missed, self.seen = 0, self.seen + 1
         self.prominence += prominence(kp, image_wh)
+
+
+@dataclass(frozen=True)
+class Seen:
+    """One person's keypoints measured once per frame (each is compared with every track)."""
+    kp: np.ndarray                      # (25, 3)
+    box: np.ndarray | None              # (4,) px, None: untrackable (< 3 keypoints)
+    root: np.ndarray | None             # (2,) px
+    size: float                         # px
+
+    @classmethod
+    def of(cls, kp: np.ndarray) -> "Seen":
+        b = box(kp)
+        return cls(kp, b, None, 0.0) if b is None else cls(kp, b, root_px(kp), size_px(kp))
 
 
 class Tracker:
@@ -158,9 +171,10 @@ class Tracker:
     def update(self, people: list[np.ndarray]) -> list[int | None]:
         """people: [(25, 3)] of one frame -> [track id or None (untrackable: < 3 keypoints)]."""
         ids: list[int | None] = [None] * len(people)
-        ok = [i for i, kp in enumerate(people) if box(kp) is not None]
-        pairs = sorted((t.cost(people[i]), tid, i) for tid, t in self.tracks.items() for i in ok
-                       if t.gate(people[i], self.max_step))
+        seen = [Seen.of(kp) for kp in people]
+        ok = [i for i, m in enumerate(seen) if m.box is not None]
+        pairs = sorted((t.cost(seen[i]), tid, i) for tid, t in self.tracks.items() for i in ok
+                       if t.gate(seen[i], self.max_step))
         used_t, used_p = set(), set()
         for _, tid, i in pairs:                      # greedy: cheapest pair first
             if tid in used_t or i in used_p:
