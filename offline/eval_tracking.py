@@ -84,16 +84,24 @@ def hips_x(kp):
     return kp[INDEX["MidHip"], 0]
 
 
+def _crossings(seeds: int):
+    """(name, occluded frames, one crossing per noise draw) with and without the occlusion."""
+    for name, occ in (("crossing", (0, 0)), ("crossing + 1 s occlusion", (45, 75))):
+        yield name, occ, [crossing(np.random.default_rng(seed), occlude=occ) for seed in range(seeds)]
+
+
+def _tracker() -> tracking.Tracker:
+    return tracking.Tracker(FPS, image_wh=(1920, 1080))
+
+
 def synthetic(seeds: int = 20) -> dict:
     """The crossing (with and without a 1 s occlusion) over `seeds` noise draws, live tracker:
     identity switches (a frame on B) and the share of A's visible frames given as A."""
     out = {}
-    for name, occ in (("crossing", (0, 0)), ("crossing + 1 s occlusion", (45, 75))):
+    for name, occ, seqs in _crossings(seeds):
         switches = right = visible = 0
-        for seed in range(seeds):
-            rng = np.random.default_rng(seed)
-            seq = crossing(rng, occlude=occ)
-            perf = tracking.Performer(tracking.Tracker(FPS, image_wh=(1920, 1080)))
+        for seq in seqs:
+            perf = tracking.Performer(_tracker())
             for f, people in enumerate(seq):
                 k, _, _ = perf.step(people)
                 on_a = k is not None and abs(hips_x(people[k]) - (300 + 10 * f)) < 10
@@ -111,12 +119,11 @@ def synthetic_people(seeds: int = 20) -> dict:
     two hips are within 30 px are either); and the share of frames each visible person is
     captured in."""
     out = {}
-    for name, occ in (("crossing, --people 2", (0, 0)), ("crossing + 1 s occlusion, --people 2", (45, 75))):
+    for name, _, seqs in _crossings(seeds):
+        name += ", --people 2"
         switches = got = visible = 0
-        for seed in range(seeds):
-            rng = np.random.default_rng(seed)
-            seq = crossing(rng, occlude=occ)
-            crowd = tracking.Crowd(tracking.Tracker(FPS, image_wh=(1920, 1080)), 2)
+        for seq in seqs:
+            crowd = tracking.Crowd(_tracker(), 2)
             who: dict[int, set] = {}
             for f, people in enumerate(seq):
                 xa, xb = 300 + 10 * f, 1900 - 25 * (f - 20)
