@@ -14,7 +14,7 @@ from planted.nodes.bvh_sink import SPOOL, BvhSink
 from planted.stream.errors import EXIT_INTERRUPTED
 from planted.stream.supervisor import reap_stale
 from tests.test_faults import frames_in, planted, write_chain
-from tests.test_sink_restart import _bvh_frames
+from tests.test_sink_restart import _bvh_frames, fed
 
 
 def _started(tmp_path, sink_delay_s: float = 0.0):
@@ -93,10 +93,7 @@ def test_reap_leaves_live_runs_and_other_names_alone(tmp_path):
 
 def test_bvh_of_a_killed_run_is_recovered_from_its_spool(tmp_path, capsys):
     path = tmp_path / "walk.bvh"
-    s = BvhSink(str(path))
-    s.setup()
-    for f in _bvh_frames(30):
-        s.write(f)
+    s = fed(BvhSink(str(path)), _bvh_frames(30))
     s._spool.write(b"\x01" * (SPOOL.itemsize // 3))        # killed mid-record; no teardown, no BVH
     assert not path.exists()
     assert main(["recover", str(s.spool_path)]) == 0
@@ -112,10 +109,7 @@ def test_bvh_of_a_killed_run_is_recovered_from_its_spool(tmp_path, capsys):
 
 
 def test_bvh_sink_keeps_frames_on_disk_not_in_memory(tmp_path):
-    s = BvhSink(str(tmp_path / "w.bvh"))
-    s.setup()
-    for f in _bvh_frames(20):
-        s.write(f)
+    s = fed(BvhSink(str(tmp_path / "w.bvh")), _bvh_frames(20))
     assert s.n_spooled == 20 and s.spool_path.stat().st_size == 20 * SPOOL.itemsize
     assert not any(isinstance(v, list) and v for v in vars(s).values())     # no per-frame lists
     s.flush(), s.teardown()

@@ -153,16 +153,21 @@ def test_killed_mcap_sink_goes_on_in_a_numbered_file(tmp_path, capfd):
     assert "the recorder was restarted" in text and f"part 1: {part1}" in text
 
 
+def fed(sink, frames):
+    """The sink set up and given these frames (no teardown: as a killed run leaves it)."""
+    sink.setup()
+    for f in frames:
+        sink.write(f)
+    return sink
+
+
 def frames(n: int, start: int = 0):
     return [f for f in CountSource(n=start + n).frames()][start:]
 
 
 def test_jsonl_restart_keeps_what_is_there(tmp_path, caplog):
     path = tmp_path / "a.jsonl"
-    s = JsonlSink(str(path))
-    s.setup()
-    for f in frames(5):
-        s.write(f)
+    s = fed(JsonlSink(str(path)), frames(5))
     s._fh.write('{"frame": 5, "t": 0.1')                             # killed mid-line: no teardown
     s._fh.flush()
     s2 = JsonlSink(str(path))
@@ -236,16 +241,10 @@ def _bvh_frames(n: int, start: int = 0):
 def test_bvh_restart_after_a_kill_takes_its_spool_back(tmp_path, caplog):
     from planted.kinematics import bvh as pbvh
     whole = tmp_path / "whole.bvh"
-    ref = BvhSink(str(whole))
-    ref.setup()
-    for f in _bvh_frames(40):
-        ref.write(f)
+    ref = fed(BvhSink(str(whole)), _bvh_frames(40))
     ref.flush(), ref.teardown()
     path = tmp_path / "walk.bvh"
-    s = BvhSink(str(path))
-    s.setup()
-    for f in _bvh_frames(25):
-        s.write(f)
+    s = fed(BvhSink(str(path)), _bvh_frames(25))
     s._spool.write(b"\x01" * (SPOOL.itemsize // 2))                  # killed mid-record, no teardown
     assert not path.exists()
     s2 = BvhSink(str(path))
@@ -264,10 +263,7 @@ def test_bvh_restart_after_a_kill_takes_its_spool_back(tmp_path, caplog):
 def test_bvh_restart_after_a_saved_crash_goes_to_a_numbered_file(tmp_path, caplog):
     from planted.kinematics import bvh as pbvh
     path = tmp_path / "walk.bvh"
-    s = BvhSink(str(path))
-    s.setup()
-    for f in _bvh_frames(20):
-        s.write(f)
+    s = fed(BvhSink(str(path)), _bvh_frames(20))
     s.teardown()                                  # an exception: teardown saved what arrived
     s2 = BvhSink(str(path))
     s2.restart_count = 1
