@@ -53,6 +53,11 @@ import numpy as np
 from planted.stream.layout import BODY_25, K25
 from . import quat
 
+try:                                          # compiled kernels (numba): a declared dependency
+    from . import _retract
+except ImportError:                           # pragma: no cover - only without numba installed
+    _retract = None
+
 NAMES = tuple(BODY_25) + ("Spine", "Chest")
 J = len(NAMES)
 INDEX = {n: i for i, n in enumerate(NAMES)}
@@ -398,10 +403,35 @@ for _lv in range(_DEPTH.max() + 1):
 _LEGS = [tuple(INDEX[f"{s}{n}"] for n in ("Hip", "Knee", "Ankle", "Heel", "BigToe", "SmallToe"))
          for s in ("L", "R")]
 _LEG_INDEX = np.array(_LEGS)                  # (2, 6) left, right: hip, knee, ankle, heel, big toe, small toe
+# For the compiled retraction: each real branch child's (branch, column), the joints below the root by depth.
+_BR_SLOT = np.ascontiguousarray(np.argwhere(_BR_REAL.reshape(_BR_KIDS.shape)), np.int64)
+_BELOW_ROOT = np.concatenate(_LEVELS).astype(np.int64)
 
 
 def retract(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndarray = False,
             toe_anchor: np.ndarray | None = None) -> np.ndarray:
+    """`retract_numpy` (below: the contract), compiled (kinematics/_retract.py, the same bits)
+    for one person's lengths (J,) and positions (J, 3) or (F, J, 3)."""
+    x = np.asarray(pos_m, np.float64)
+    L = np.asarray(lengths_m, np.float64)
+    if L.shape != (J,) or x.ndim not in (2, 3) or x.shape[-2:] != (J, 3) or _retract is None:
+        return retract_numpy(x, L, feet_first, toe_anchor)
+    xf = np.ascontiguousarray(x.reshape(-1, J, 3))
+    F = len(xf)
+    dirs = rest_dirs(L)
+    R = _branch_worlds(xf, dirs)                                       # (F, B, 3, 3)
+    fit = np.einsum("fbik,bck->fbci", R, dirs[_BR_KIDS, :] * L[_BR_KIDS, None])
+    ff = np.ascontiguousarray(np.broadcast_to(np.asarray(feet_first, bool), x.shape[:-2] + (2,)).reshape(F, 2))
+    toe = (np.zeros((F, 2), bool) if toe_anchor is None else
+           np.ascontiguousarray(np.broadcast_to(np.asarray(toe_anchor, bool), x.shape[:-2] + (2,)).reshape(F, 2)))
+    q = np.empty_like(xf)
+    _retract.retract_frames(xf, L, np.ascontiguousarray(fit), ff, toe, _CHAIN, PARENTS, _BR_CHILD, _BR_SLOT,
+                            _BELOW_ROOT, _LEG_INDEX.ravel(), ROOT, q)
+    return q.reshape(x.shape)
+
+
+def retract_numpy(pos_m: np.ndarray, lengths_m: np.ndarray, feet_first: bool | np.ndarray = False,
+                  toe_anchor: np.ndarray | None = None) -> np.ndarray:
     """fk(*ik(pos_m)) with these lengths, computed on positions only (fast): every bone keeps
     its direction and gets its length; each branch's children are placed rigidly by the
     branch fit. (..., J, 3) -> (..., J, 3).

@@ -30,12 +30,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import os
+
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from planted.kinematics import skeleton as sk
+from planted.nodes import _assembly as _asm
 from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 
 
@@ -45,6 +48,8 @@ from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 # reduction is not guaranteed bit-identical. OMP_NUM_THREADS is read when numpy loads, too
 # early for a node, so the limit is set in the loaded libraries (threadpoolctl; it persists).
 threadpool_limits(limits=1, user_api="blas")
+# The compiled assembly of the normal equations (nodes/_assembly.py); False: the numpy one.
+COMPILED = os.environ.get("PLANTED_COMPILED", "1") != "0"
 
 J = sk.J
 NV = 3 * J                      # variables per frame
@@ -562,6 +567,54 @@ def _hessian_entries(tm: Term, n: int):
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):
     """J^T J in lower banded form (BAND + 1, n), J^T r (n,), and the cost 0.5 |r|^2.
 
+    Compiled (nodes/_assembly.py: one kernel call per slot pair and per slot, the same sums
+    in the same order as `normal_equations_numpy`, so the same bits); COMPILED False (or
+    PLANTED_COMPILED=0 in the environment) uses the numpy assembly."""
+    if not COMPILED:
+        return normal_equations_numpy(x, pb, stage)
+    n = pb.W * NV
+    band = min(BAND, n - 1)
+    size = (band + 1) * n
+    ab, g, cost, const, bad = np.zeros(size), np.zeros(n), 0.0, [], 0
+    for tm in terms(x, pb, stage):
+        cost += 0.5 * float(np.sum(tm.r * tm.r))
+        r = np.ascontiguousarray(tm.r, np.float64)
+        slots = [(np.ascontiguousarray(b, np.int64), np.ascontiguousarray(j, np.float64)) for b, j in tm.slots]
+        for ba, ja in slots:
+            if ja.ndim == 1:
+                _asm.grad_scalar(g, ba, ja, r)
+            else:
+                _asm.grad_full(g, ba, ja, r)
+        if tm.const is not None:
+            const.append(_const_hessian(tm, n, size))
+            continue
+        for ia, (ba, ja) in enumerate(slots):
+            for ib in range(ia, len(slots)):
+                bb, jb = slots[ib]
+                if ja.ndim == 1 and jb.ndim == 1:
+                    bad += _asm.hess_diag(ab, n, band, ba, bb, ja, jb)
+                elif ib == ia:
+                    bad += _asm.hess_lower(ab, n, band, ba, ja)
+                else:                            # a scalar slot as (N, 1, 1)
+                    bad += _asm.hess_all(ab, n, band, ba, bb, ja.reshape(len(ja), -1, 3) if ja.ndim == 3
+                                         else ja.reshape(-1, 1, 1), jb.reshape(len(jb), -1, 3) if jb.ndim == 3
+                                         else jb.reshape(-1, 1, 1), ja.ndim == 1, jb.ndim == 1)
+    assert bad == 0, "term couples frames further apart than the band"
+    ab += _const_sum(const)
+    return ab.reshape(band + 1, n), g, cost
+
+
+def _const_sum(const: list) -> np.ndarray | float:
+    """The constant terms' J^T J, summed once per combination (cached)."""
+    ckey = tuple(const)
+    if ckey not in _CONST_CACHE:
+        _CONST_CACHE[ckey] = sum(_CONST_CACHE[k] for k in const) if const else 0.0
+    return _CONST_CACHE[ckey]
+
+
+def normal_equations_numpy(x: np.ndarray, pb: Problem, stage: int):
+    """`normal_equations` assembled with numpy (the reference of the compiled assembly).
+
     The indices of every entry depend only on the terms' structure (which joints of which
     frames they hold), which repeats from frame to frame: they are computed once per
     structure (`_plan`) and only the values are built per call, in the same order, so the
@@ -587,10 +640,7 @@ def normal_equations(x: np.ndarray, pb: Problem, stage: int):
         else:
             hv += _pair_values(tm, tp)
     ab = np.bincount(hi, np.concatenate(hv), minlength=size)
-    ckey = tuple(const)
-    if ckey not in _CONST_CACHE:                 # the constant terms, summed once
-        _CONST_CACHE[ckey] = sum(_CONST_CACHE[k] for k in const) if const else np.zeros(size)
-    ab += _CONST_CACHE[ckey]
+    ab += _const_sum(const)
     g = np.bincount(gi, np.concatenate(gv), minlength=n)
     return ab.reshape(band + 1, n), g, cost
 

@@ -153,3 +153,17 @@ def test_retract_feet_first_per_leg():
         assert np.abs(q[~m][:, leg] - plain[~m][:, leg]).max() < 1e-12
     lr, r7 = sk.ik(q)
     assert np.abs(sk.fk(lr, r7[..., :3], lengths) - q).max() < 1e-6
+
+
+def test_compiled_retract_equals_numpy_bits():
+    """kinematics/_retract.py is the numpy retraction operation for operation: same bits, for
+    every leg / toe combination, one frame or a window, near-straight and folded legs."""
+    rng = np.random.default_rng(7)
+    for trial in range(40):
+        lengths, lrot, root = _random_pose(6, seed=trial)
+        x = sk.fk(lrot, root, lengths) + rng.normal(0, 0.03 if trial % 2 else 0.3, (6, sk.J, 3))
+        ff, toe = rng.random((6, 2)) > 0.5, rng.random((6, 2)) > 0.5
+        for args in ((x, lengths), (x, lengths, True), (x, lengths, ff, toe), (x[2], lengths, ff[2], toe[2])):
+            got, want = sk.retract(*args), sk.retract_numpy(*args)
+            assert got.shape == want.shape and np.array_equal(got, want), np.abs(got - want).max()
+    assert not np.array_equal(sk.retract(x, lengths, ff, toe), sk.retract(x, lengths))   # the legs really moved

@@ -1,0 +1,68 @@
+"""The compiled normal equations (nodes/_assembly.py) equal the numpy assembly to the bit:
+on synthetic windows of every term kind, on a term mixing scalar and full slots (as a new
+cost term may), and on the window problems a ReconNode really solves on a walk."""
+import numpy as np
+import pytest
+
+from planted.nodes import _solver as S
+from tests.test_recon import _frames, walk  # noqa: F401  (the module fixture)
+from tests.test_solver import _problem
+
+
+def _same(x, pb, stage, compiled=S.normal_equations):
+    a1, g1, c1 = S.normal_equations_numpy(x, pb, stage)
+    a2, g2, c2 = compiled(x, pb, stage)
+    assert a1.shape == a2.shape and np.array_equal(a1, a2), np.abs(a1 - a2).max()
+    assert np.array_equal(g1, g2), np.abs(g1 - g2).max()
+    assert c1 == c2
+    return a2
+
+
+@pytest.mark.parametrize("stage", [1, 2])
+@pytest.mark.parametrize("rel3d,zv_image,huber", [(False, False, 1e9), (True, False, 2.5), (False, True, 2.5)])
+def test_compiled_assembly_equals_numpy_bits(stage, rel3d, zv_image, huber):
+    assert S.COMPILED                              # the default path is the compiled one
+    for W in (3, 6, 8):
+        x, pb = _problem(W=W, rel3d=rel3d, zv_image=zv_image, huber=huber)
+        x = x + np.random.default_rng(W).normal(0, 0.01, x.shape)
+        ab = _same(x, pb, stage)
+        assert np.abs(ab).max() > 100              # a real band, not zeros on both sides
+
+
+def test_a_term_mixing_scalar_and_full_slots(monkeypatch):
+    """A new term's slots may pair a scalar slot with a full one, or repeat a base array."""
+    x, pb = _problem(W=5)
+    rng = np.random.default_rng(3)
+    base = S._base(np.array([2, 3, 4, 4]), np.array([0, 5, 9, 20]))
+    extra = [S.Term(rng.normal(size=(4, 3)), [(base, rng.normal(size=4)), (base - S.NV, rng.normal(size=(4, 3, 3)))]),
+             S.Term(rng.normal(size=(4, 2)), [(base, rng.normal(size=(4, 2, 3))), (base, rng.normal(size=(4, 2, 3)))]),
+             S.Term(rng.normal(size=(4, 3)), [(base, S._eye(0.7, 4)), (base - 2 * S.NV, S._eye(-0.7, 4))])]
+    real = S.terms
+    monkeypatch.setattr(S, "terms", lambda x, pb, stage: real(x, pb, stage) + extra)
+    _same(x, pb, 2)
+
+
+def test_a_term_wider_than_the_band_is_refused(monkeypatch):
+    x, pb = _problem(W=5)
+    far = S._base(np.array([4]), np.array([0]))
+    bad = S.Term(np.ones((1, 3)), [(far, S._eye(1.0, 1)), (far - 3 * S.NV, S._eye(-1.0, 1))])
+    real = S.terms
+    monkeypatch.setattr(S, "terms", lambda x, pb, stage: real(x, pb, stage) + [bad])
+    with pytest.raises(AssertionError, match="further apart than the band"):
+        S.normal_equations(x, pb, 2)
+
+
+def test_recon_windows_assemble_to_the_same_bits(walk, monkeypatch):  # noqa: F811
+    from planted.nodes.recon import ReconNode
+    seen = []
+    real = S.normal_equations
+
+    def check(x, pb, stage):
+        seen.append(stage)
+        _same(x, pb, stage)
+        return real(x, pb, stage)
+    monkeypatch.setattr(S, "normal_equations", check)
+    node = ReconNode()
+    for f in list(_frames(*walk))[:30]:
+        node.process(f)
+    assert len(seen) > 40 and set(seen) == {1, 2}
