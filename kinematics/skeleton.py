@@ -54,9 +54,9 @@ from planted.stream.layout import BODY_25, K25
 from . import quat
 
 try:                                          # compiled kernels (numba): a declared dependency
-    from . import _retract
+    from . import _ik, _retract
 except ImportError:                           # pragma: no cover - only without numba installed
-    _retract = None
+    _ik = _retract = None
 
 NAMES = tuple(BODY_25) + ("Spine", "Chest")
 J = len(NAMES)
@@ -340,6 +340,22 @@ def _branch_worlds(pos_m: np.ndarray, dirs: np.ndarray) -> np.ndarray:
 
 
 def ik(pos_m: np.ndarray, lengths_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`ik_numpy` (below: the contract), compiled (kinematics/_ik.py; agrees to ~1e-15, not
+    to the bit) for positions (J, 3) or (F, J, 3)."""
+    pos_m = np.asarray(pos_m, np.float64)
+    if _ik is None or pos_m.ndim not in (2, 3) or pos_m.shape[-2:] != (J, 3):
+        return ik_numpy(pos_m, lengths_m)
+    xf = np.ascontiguousarray(pos_m.reshape(-1, J, 3))
+    L = bone_lengths(xf) if lengths_m is None else np.broadcast_to(np.asarray(lengths_m, np.float64), (len(xf), J))
+    gb = np.ascontiguousarray(_branch_worlds(xf, rest_dirs(L[0]) if lengths_m is not None and
+                                             np.ndim(lengths_m) == 1 else rest_dirs(L)))
+    lrot = np.empty(xf.shape[:-1] + (4,))
+    _ik.ik_frames(xf, gb, REST_DIRS, ORDER, PARENTS, _IK_CHILD, _IK_SLOT, _IK_KIND, SPINE, CHEST, lrot)
+    lrot = lrot.reshape(pos_m.shape[:-1] + (4,))
+    return lrot, np.concatenate([pos_m[..., ROOT, :], lrot[..., ROOT, :]], axis=-1)
+
+
+def ik_numpy(pos_m: np.ndarray, lengths_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Local rotations from joint positions (see module docstring for the rules).
 
     pos_m -- (..., J, 3) joint positions. Returns lrot (..., J, 4) and root (..., 7).
@@ -403,6 +419,11 @@ for _lv in range(_DEPTH.max() + 1):
 _LEGS = [tuple(INDEX[f"{s}{n}"] for n in ("Hip", "Knee", "Ankle", "Heel", "BigToe", "SmallToe"))
          for s in ("L", "R")]
 _LEG_INDEX = np.array(_LEGS)                  # (2, 6) left, right: hip, knee, ankle, heel, big toe, small toe
+# For the compiled IK: per joint 0 leaf, 1 one child (_IK_CHILD), 2 branch (_IK_SLOT into the branch fits).
+_IK_KIND = np.array([0 if not CHILDREN[j] else 1 if len(CHILDREN[j]) == 1 else 2 for j in range(J)], np.int64)
+_IK_CHILD = np.array([CHILDREN[j][0] if len(CHILDREN[j]) == 1 else -1 for j in range(J)], np.int64)
+_IK_SLOT = np.array([_BRANCH_SLOT.get(j, -1) for j in range(J)], np.int64)
+assert np.array_equal(REST_DIRS[CHEST], [0.0, 1.0, 0.0])      # the twist axis kinematics/_ik.py assumes
 # For the compiled retraction: each real branch child's (branch, column), the joints below the root by depth.
 _BR_SLOT = np.ascontiguousarray(np.argwhere(_BR_REAL.reshape(_BR_KIDS.shape)), np.int64)
 _BELOW_ROOT = np.concatenate(_LEVELS).astype(np.int64)

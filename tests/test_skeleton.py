@@ -167,3 +167,25 @@ def test_compiled_retract_equals_numpy_bits():
             got, want = sk.retract(*args), sk.retract_numpy(*args)
             assert got.shape == want.shape and np.array_equal(got, want), np.abs(got - want).max()
     assert not np.array_equal(sk.retract(x, lengths, ff, toe), sk.retract(x, lengths))   # the legs really moved
+
+
+def test_compiled_ik_equals_numpy_ik():
+    """kinematics/_ik.py against skeleton.ik_numpy: random poses (noisy, so the branch fits
+    are inexact), one frame or a batch, given or measured lengths, and a bone turned exactly
+    against its rest direction (the half-turn case)."""
+    rng = np.random.default_rng(11)
+    cases = []
+    for trial in range(30):
+        lengths, lrot, root = _random_pose(4, seed=trial)
+        x = sk.fk(lrot, root, lengths) + rng.normal(0, 0.01 * (trial % 3), (4, sk.J, 3))
+        cases += [(x, lengths), (x[1], lengths), (x,), (x[2],)]
+    folded = sk.rest_pose()
+    knee, ankle = INDEX["RKnee"], INDEX["RAnkle"]
+    folded[[ankle, INDEX["RHeel"], INDEX["RBigToe"], INDEX["RSmallToe"]]] += 2 * (folded[knee] - folded[ankle])
+    cases.append((folded,))
+    for args in cases:
+        (got, groot), (want, wroot) = sk.ik(*args), sk.ik_numpy(*args)
+        assert got.shape == want.shape and groot.shape == wroot.shape
+        assert np.abs(got - want).max() < 1e-12 and np.abs(groot - wroot).max() < 1e-12
+    lrot, root = sk.ik(folded)
+    assert np.allclose(sk.fk(lrot, root[:3], sk.bone_lengths(folded)), folded, atol=1e-9)
