@@ -567,41 +567,58 @@ def _hessian_entries(tm: Term, n: int):
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):
     """J^T J in lower banded form (BAND + 1, n), J^T r (n,), and the cost 0.5 |r|^2.
 
-    Compiled (nodes/_assembly.py: one kernel call per slot pair and per slot, the same sums
-    in the same order as `normal_equations_numpy`, so the same bits); COMPILED False (or
-    PLANTED_COMPILED=0 in the environment) uses the numpy assembly."""
+    Compiled (nodes/_assembly.py: one kernel call per term, the same sums in the same order
+    as `normal_equations_numpy`, so the same values; the band comes column-major, a
+    transposed view, which LAPACK reads without a copy). COMPILED False (PLANTED_COMPILED=0
+    in the environment): the numpy assembly."""
     if not COMPILED:
         return normal_equations_numpy(x, pb, stage)
     n = pb.W * NV
     band = min(BAND, n - 1)
-    size = (band + 1) * n
-    ab, g, cost, const, bad = np.zeros(size), np.zeros(n), 0.0, [], 0
+    ld = band + 1
+    ab, g, cost, const, bad = np.zeros(ld * n), np.zeros(n), 0.0, [], 0
     for tm in terms(x, pb, stage):
         cost += 0.5 * float(np.sum(tm.r * tm.r))
-        r = np.ascontiguousarray(tm.r, np.float64)
-        slots = [(np.ascontiguousarray(b, np.int64), np.ascontiguousarray(j, np.float64)) for b, j in tm.slots]
-        for ba, ja in slots:
-            if ja.ndim == 1:
-                _asm.grad_scalar(g, ba, ja, r)
-            else:
-                _asm.grad_full(g, ba, ja, r)
         if tm.const is not None:
-            const.append(_const_hessian(tm, n, size))
+            const.append(_const_hessian(tm, n, ld * n))
+        r = np.ascontiguousarray(tm.r, np.float64)
+        b = [np.ascontiguousarray(b, np.int64) for b, _ in tm.slots]
+        j = [np.ascontiguousarray(j, np.float64).reshape(len(j), -1, 3 if j.ndim == 3 else 1) for _, j in tm.slots]
+        if len(b) <= 4:                          # one kernel call for the whole term
+            k = len(b)
+            bad += _asm.term(ab, g, ld, band, r, k, *(b + [_NO_BASE] * (4 - k)), *(j + [_NO_JAC] * (4 - k)),
+                             tm.const is None)
             continue
-        for ia, (ba, ja) in enumerate(slots):
-            for ib in range(ia, len(slots)):
-                bb, jb = slots[ib]
-                if ja.ndim == 1 and jb.ndim == 1:
-                    bad += _asm.hess_diag(ab, n, band, ba, bb, ja, jb)
-                elif ib == ia:
-                    bad += _asm.hess_lower(ab, n, band, ba, ja)
-                else:                            # a scalar slot as (N, 1, 1)
-                    bad += _asm.hess_all(ab, n, band, ba, bb, ja.reshape(len(ja), -1, 3) if ja.ndim == 3
-                                         else ja.reshape(-1, 1, 1), jb.reshape(len(jb), -1, 3) if jb.ndim == 3
-                                         else jb.reshape(-1, 1, 1), ja.ndim == 1, jb.ndim == 1)
+        for ba, ja in zip(b, j):
+            _asm.grad(g, ba, ja, r)
+        if tm.const is None:
+            for ia in range(len(b)):
+                for ib in range(ia, len(b)):
+                    bad += _asm.pair(ab, ld, band, b[ia], b[ib], j[ia], j[ib], ia == ib)
     assert bad == 0, "term couples frames further apart than the band"
-    ab += _const_sum(const)
-    return ab.reshape(band + 1, n), g, cost
+    idx, val = _const_entries(const, n, ld)
+    ab[idx] += val
+    return ab.reshape(n, ld).T, g, cost
+
+
+_NO_BASE, _NO_JAC = np.zeros(0, np.int64), np.zeros((0, 1, 1))      # unused slots of _asm.term
+_CONST_ENTRIES: dict = {}
+
+
+def _const_entries(const: list, n: int, ld: int) -> tuple[np.ndarray, np.ndarray]:
+    """The constant terms' summed J^T J as (indices into the column-major band, values),
+    nonzero entries only (a few diagonals; adding a zero changes no value, at most the sign
+    of a zero)."""
+    key = (tuple(const), n, ld)
+    e = _CONST_ENTRIES.get(key)
+    if e is None:
+        if len(_CONST_ENTRIES) > 256:
+            _CONST_ENTRIES.clear()
+        cs = np.broadcast_to(_const_sum(const), (ld * n,))
+        nz = np.flatnonzero(cs)
+        d, c = np.divmod(nz, n)
+        e = _CONST_ENTRIES[key] = (c * ld + d, cs[nz].copy())
+    return e
 
 
 def _const_sum(const: list) -> np.ndarray | float:
