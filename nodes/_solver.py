@@ -48,6 +48,9 @@ from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 # reduction is not guaranteed bit-identical. OMP_NUM_THREADS is read when numpy loads, too
 # early for a node, so the limit is set in the loaded libraries (threadpoolctl; it persists).
 threadpool_limits(limits=1, user_api="blas")
+# LAPACK's banded Cholesky itself (what scipy.linalg.cholesky_banded / cho_solve_banded
+# call, without their argument handling: ~0.1 ms per frame).
+_PBTRF, _PBTRS = sla.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
 # The compiled assembly of the normal equations (nodes/_assembly.py); False: the numpy one.
 COMPILED = os.environ.get("PLANTED_COMPILED", "1") != "0"
 
@@ -689,18 +692,20 @@ def solve(x0: np.ndarray, pb: Problem, stage: int, iterations: int,
             costs.append(c)
             lam = max(lam * 0.3, lam0)
         prev = (x, ab, g, c, diag)
-        abd = ab[:, f0:]                         # a view; cholesky_banded copies it
+        abd = ab[:, f0:]                         # a view; dpbtrf factors a copy
         for _ in range(3):
             abd[0] = diag * (1.0 + lam) + 1e-9
-            try:
-                chol = sla.cholesky_banded(abd, lower=True, check_finite=False)
+            chol, info = _PBTRF(abd, lower=1)
+            if info == 0:
                 break
-            except np.linalg.LinAlgError:       # not positive definite: damp harder, retry
-                lam *= 100.0
+            if info < 0:
+                raise ValueError(f"dpbtrf: illegal value in argument {-info}")
+            lam *= 100.0                        # not positive definite: damp harder, retry
         else:
             break
+        sol, info = _PBTRS(chol, g[f0:], lower=1)
         step = np.zeros(x.size)
-        step[f0:] = -sla.cho_solve_banded((chol, True), g[f0:], check_finite=False)
+        step[f0:] = -sol
         step = step.reshape(x.shape)
         # A crude trust region: no joint moves more than max_step_m in one iteration.
         norm = np.linalg.norm(step, axis=-1).max()
