@@ -586,7 +586,8 @@ def normal_equations(x: np.ndarray, pb: Problem, stage: int):
             const.append(_const_hessian(tm, n, ld * n))
         r = np.ascontiguousarray(tm.r, np.float64)
         b = [np.ascontiguousarray(b, np.int64) for b, _ in tm.slots]
-        j = [np.ascontiguousarray(j, np.float64).reshape(len(j), -1, 3 if j.ndim == 3 else 1) for _, j in tm.slots]
+        j = [np.ascontiguousarray(j, np.float64) for _, j in tm.slots]
+        j = [a if a.ndim == 3 else a.reshape(-1, 1, 1) for a in j]    # a scalar slot as (N, 1, 1)
         if len(b) <= 4:                          # one kernel call for the whole term
             k = len(b)
             bad += _asm.term(ab, g, ld, band, r, k, *(b + [_NO_BASE] * (4 - k)), *(j + [_NO_JAC] * (4 - k)),

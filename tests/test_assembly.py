@@ -30,13 +30,16 @@ def test_compiled_assembly_equals_numpy_bits(stage, rel3d, zv_image, huber):
 
 
 def test_a_term_mixing_scalar_and_full_slots(monkeypatch):
-    """A new term's slots may pair a scalar slot with a full one, or repeat a base array."""
+    """A new term's slots may pair a scalar slot with a full one, repeat a base array, have
+    no rows (nothing active in this window) or more than four slots."""
     x, pb = _problem(W=5)
     rng = np.random.default_rng(3)
     base = S._base(np.array([2, 3, 4, 4]), np.array([0, 5, 9, 20]))
     extra = [S.Term(rng.normal(size=(4, 3)), [(base, rng.normal(size=4)), (base - S.NV, rng.normal(size=(4, 3, 3)))]),
              S.Term(rng.normal(size=(4, 2)), [(base, rng.normal(size=(4, 2, 3))), (base, rng.normal(size=(4, 2, 3)))]),
-             S.Term(rng.normal(size=(4, 3)), [(base, S._eye(0.7, 4)), (base - 2 * S.NV, S._eye(-0.7, 4))])]
+             S.Term(rng.normal(size=(4, 3)), [(base, S._eye(0.7, 4)), (base - 2 * S.NV, S._eye(-0.7, 4))]),
+             S.Term(np.zeros((0, 3)), [(base[:0], S._eye(0.5, 0)), (base[:0], np.zeros((0, 3, 3)))]),   # no rows
+             S.Term(rng.normal(size=(4, 3)), [(base - k * S.NV // 3, rng.normal(size=4)) for k in range(6)])]   # > 4 slots
     real = S.terms
     monkeypatch.setattr(S, "terms", lambda x, pb, stage: real(x, pb, stage) + extra)
     _same(x, pb, 2)
