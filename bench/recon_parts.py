@@ -6,8 +6,9 @@ the torso joints add: min over repeats, one thread.
 A stage-2 problem of `--frames` frames (the node's stage-2 size: 6 free + 2 held) on a
 noisy pose with 2D and root-relative 3D on the 25 BODY_25 joints and every foot point
 locked. Printed: terms, normal equations, the banded Cholesky solve, the retraction and IK,
-and the torso's own bending term; the baseline in the same run is the banded Cholesky of
-the 25-joint layout (75 unknowns per frame, band 150) on a matrix of the same kind.
+and the torso's own bending term; the baselines in the same run: the banded Cholesky of the
+25-joint layout (75 unknowns per frame, band 150) on a matrix of the same kind, and the
+numpy versions of the compiled parts (nodes/_assembly.py, kinematics/_retract.py, _ik.py).
 """
 from __future__ import annotations
 
@@ -56,19 +57,23 @@ def main(argv=None) -> int:
     tm = S._torso_term(x, pb)
     index = S._hessian_index(tm, W * S.NV)          # cached by the solver's assembly plan
     rows = [("terms (all)", best_us(lambda: S.terms(x, pb, 2))),
-            ("normal equations (all terms)", best_us(lambda: S.normal_equations(x, pb, 2))),
+            ("normal equations (all terms; compiled assembly)", best_us(lambda: S.normal_equations(x, pb, 2))),
+            ("  baseline: the numpy assembly", best_us(lambda: S.normal_equations_numpy(x, pb, 2))),
             ("  of which the torso bending term", best_us(lambda: S._torso_term(x, pb))
              + best_us(lambda: S._pair_values(tm, index))),
             (f"banded Cholesky solve, {S.NV} unknowns/frame, band {S.BAND}", chol_us(S.NV)),
             (f"  baseline: 25 joints, 75 unknowns/frame, band 150", chol_us(75)),
-            ("retraction (skeleton.retract, both legs by IK)",
+            ("retraction (skeleton.retract, both legs by IK; compiled)",
              best_us(lambda: sk.retract(x, sk.DEFAULT_LENGTHS_M, feet_first=np.ones((W, 2), bool)))),
-            ("IK of one frame (skeleton.ik)", best_us(lambda: sk.ik(x[0])))]
+            ("  baseline: skeleton.retract_numpy",
+             best_us(lambda: sk.retract_numpy(x, sk.DEFAULT_LENGTHS_M, feet_first=np.ones((W, 2), bool)))),
+            ("IK of one frame (skeleton.ik; compiled)", best_us(lambda: sk.ik(x[0]))),
+            ("  baseline: skeleton.ik_numpy", best_us(lambda: sk.ik_numpy(x[0])))]
     pairs, _ = sk.branch_pairs(sk.DEFAULT_LENGTHS_M)
     print(f"{W}-frame stage-2 problem, J = {sk.J} joints ({len(sk.BONES)} bones, {len(pairs)} branch pairs "
           f"per frame); load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; min of {a.repeat}")
     for name, us in rows:
-        print(f"  {name:<58s} {us:8.1f} us")
+        print(f"  {name:<62s} {us:8.1f} us")
     return 0
 
 

@@ -40,7 +40,8 @@ def _mul(a, b, out):
 @nb.njit(cache=True, nogil=True)
 def _between(u, v, out):
     """skeleton._between_m: the shortest rotation taking unit u to unit v (Rodrigues);
-    opposite vectors: a half turn about an axis normal to u."""
+    opposite vectors: a half turn about an axis normal to u. (Written out: loops over
+    tuples cost seconds of compile time.)"""
     k0, k1, k2 = u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]
     c = u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
     if c < -1 + 1e-9:
@@ -48,45 +49,42 @@ def _between(u, v, out):
         if a1 * a1 + a2 * a2 < 1e-8:
             a0, a1, a2 = -u[2], 0.0, u[0]                   # u x (0, 1, 0)
         n = max(math.sqrt(a0 * a0 + a1 * a1 + a2 * a2), 1e-12)
-        a = (a0 / n, a1 / n, a2 / n)
-        for i in range(3):
-            for j in range(3):
-                out[i, j] = 2 * a[i] * a[j] - (1.0 if i == j else 0.0)
+        a0, a1, a2 = a0 / n, a1 / n, a2 / n
+        out[0, 0], out[0, 1], out[0, 2] = 2 * a0 * a0 - 1.0, 2 * a0 * a1, 2 * a0 * a2
+        out[1, 0], out[1, 1], out[1, 2] = 2 * a1 * a0, 2 * a1 * a1 - 1.0, 2 * a1 * a2
+        out[2, 0], out[2, 1], out[2, 2] = 2 * a2 * a0, 2 * a2 * a1, 2 * a2 * a2 - 1.0
         return
-    kk = (k0, k1, k2)
     den = max(1 + c, 1e-9)
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = (c if i == j else 0.0) + kk[i] * kk[j] / den
-    out[0, 1] -= k2
-    out[0, 2] += k1
-    out[1, 0] += k2
-    out[1, 2] -= k0
-    out[2, 0] -= k1
-    out[2, 1] += k0
+    out[0, 0], out[0, 1], out[0, 2] = c + k0 * k0 / den, -k2 + k0 * k1 / den, k1 + k0 * k2 / den
+    out[1, 0], out[1, 1], out[1, 2] = k2 + k1 * k0 / den, c + k1 * k1 / den, -k0 + k1 * k2 / den
+    out[2, 0], out[2, 1], out[2, 2] = -k1 + k2 * k0 / den, k0 + k2 * k1 / den, c + k2 * k2 / den
 
 
 @nb.njit(cache=True, nogil=True)
 def _quat(m, q):
-    """quat.from_matrix (Shepperd's method), w >= 0."""
+    """quat.from_matrix (Shepperd's method: the largest of tr, m00, m11, m22, first on a
+    tie), w >= 0."""
     m00, m11, m22 = m[0, 0], m[1, 1], m[2, 2]
     tr = m00 + m11 + m22
     best, top = 0, tr
-    for i, v in enumerate((m00, m11, m22)):
-        if v > top:
-            best, top = i + 1, v
+    if m00 > top:
+        best, top = 1, m00
+    if m11 > top:
+        best, top = 2, m11
+    if m22 > top:
+        best = 3
     if best == 0:
-        c = (1 + tr, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
+        q[0], q[1], q[2], q[3] = 1 + tr, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
     elif best == 1:
-        c = (m[2, 1] - m[1, 2], 1 + m00 - m11 - m22, m[0, 1] + m[1, 0], m[0, 2] + m[2, 0])
+        q[0], q[1], q[2], q[3] = m[2, 1] - m[1, 2], 1 + m00 - m11 - m22, m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]
     elif best == 2:
-        c = (m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 - m00 + m11 - m22, m[1, 2] + m[2, 1])
+        q[0], q[1], q[2], q[3] = m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 - m00 + m11 - m22, m[1, 2] + m[2, 1]
     else:
-        c = (m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m00 - m11 + m22)
-    n = max(math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2] + c[3] * c[3]), 1e-12)
-    s = -1.0 / n if c[0] / n < 0 else 1.0 / n
+        q[0], q[1], q[2], q[3] = m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m00 - m11 + m22
+    n = max(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12)
+    s = -1.0 / n if q[0] / n < 0 else 1.0 / n
     for i in range(4):
-        q[i] = c[i] * s
+        q[i] = q[i] * s
 
 
 @nb.jit(nb.void(_R3, _R4, _R2, _I1, _I1, _I1, _I1, _I1, nb.int64, nb.int64, nb.float64[:, :, ::1]),
