@@ -210,7 +210,8 @@ def _eye(s, n):
                 _EYES.clear()
             e = _EYES[key] = np.broadcast_to(np.asarray(s, np.float64), (n,))
         return e
-    return np.broadcast_to(np.asarray(s, np.float64), (n,))
+    s = np.asarray(s, np.float64)
+    return s if s.shape == (n,) else np.broadcast_to(s, (n,))
 
 
 _EYES: dict = {}
@@ -251,13 +252,13 @@ def _window(W: int) -> dict:
 
 def _huber(r: np.ndarray, k: float) -> np.ndarray:
     """IRLS scale sqrt(w) per residual row (norm over the row), Huber with threshold k."""
-    n = np.linalg.norm(r, axis=1)
+    n = np.sqrt(np.add.reduce(r * r, axis=1))          # np.linalg.norm's own sum, without its overhead
     return np.sqrt(np.where(n > k, k / np.maximum(n, 1e-12), 1.0))
 
 
 def _dist_term(x, t, a, b, target, sigma, key=None):
     d = x.reshape(-1, 3)[t * J + a] - x.reshape(-1, 3)[t * J + b]       # x[t, a] - x[t, b]
-    n = np.linalg.norm(d, axis=-1)
+    n = np.sqrt(np.add.reduce(d * d, axis=-1))
     u = d / np.maximum(n, 1e-9)[:, None]
     r = ((n - target) / sigma)[:, None]
     ja = (u / sigma)[:, None, :]
