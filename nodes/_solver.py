@@ -30,12 +30,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import os
+
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from planted.kinematics import skeleton as sk
+from planted.nodes import _assembly as _asm
 from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 
 
@@ -45,6 +48,11 @@ from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 # reduction is not guaranteed bit-identical. OMP_NUM_THREADS is read when numpy loads, too
 # early for a node, so the limit is set in the loaded libraries (threadpoolctl; it persists).
 threadpool_limits(limits=1, user_api="blas")
+# LAPACK's banded Cholesky itself (what scipy.linalg.cholesky_banded / cho_solve_banded
+# call, without their argument handling: ~0.1 ms per frame).
+_PBTRF, _PBTRS = sla.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
+# The compiled assembly of the normal equations (nodes/_assembly.py); False: the numpy one.
+COMPILED = os.environ.get("PLANTED_COMPILED", "1") != "0"
 
 J = sk.J
 NV = 3 * J                      # variables per frame
@@ -202,7 +210,8 @@ def _eye(s, n):
                 _EYES.clear()
             e = _EYES[key] = np.broadcast_to(np.asarray(s, np.float64), (n,))
         return e
-    return np.broadcast_to(np.asarray(s, np.float64), (n,))
+    s = np.asarray(s, np.float64)
+    return s if s.shape == (n,) else np.broadcast_to(s, (n,))
 
 
 _EYES: dict = {}
@@ -243,13 +252,13 @@ def _window(W: int) -> dict:
 
 def _huber(r: np.ndarray, k: float) -> np.ndarray:
     """IRLS scale sqrt(w) per residual row (norm over the row), Huber with threshold k."""
-    n = np.linalg.norm(r, axis=1)
+    n = np.sqrt(np.add.reduce(r * r, axis=1))          # np.linalg.norm's own sum, without its overhead
     return np.sqrt(np.where(n > k, k / np.maximum(n, 1e-12), 1.0))
 
 
 def _dist_term(x, t, a, b, target, sigma, key=None):
     d = x.reshape(-1, 3)[t * J + a] - x.reshape(-1, 3)[t * J + b]       # x[t, a] - x[t, b]
-    n = np.linalg.norm(d, axis=-1)
+    n = np.sqrt(np.add.reduce(d * d, axis=-1))
     u = d / np.maximum(n, 1e-9)[:, None]
     r = ((n - target) / sigma)[:, None]
     ja = (u / sigma)[:, None, :]
@@ -562,6 +571,72 @@ def _hessian_entries(tm: Term, n: int):
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):
     """J^T J in lower banded form (BAND + 1, n), J^T r (n,), and the cost 0.5 |r|^2.
 
+    Compiled (nodes/_assembly.py: one kernel call per term, the same sums in the same order
+    as `normal_equations_numpy`, so the same values; the band comes column-major, a
+    transposed view, which LAPACK reads without a copy). COMPILED False (PLANTED_COMPILED=0
+    in the environment): the numpy assembly."""
+    if not COMPILED:
+        return normal_equations_numpy(x, pb, stage)
+    n = pb.W * NV
+    band = min(BAND, n - 1)
+    ld = band + 1
+    ab, g, cost, const, bad = np.zeros(ld * n), np.zeros(n), 0.0, [], 0
+    for tm in terms(x, pb, stage):
+        cost += 0.5 * float(np.sum(tm.r * tm.r))
+        if tm.const is not None:
+            const.append(_const_hessian(tm, n, ld * n))
+        r = np.ascontiguousarray(tm.r, np.float64)
+        b = [np.ascontiguousarray(b, np.int64) for b, _ in tm.slots]
+        j = [np.ascontiguousarray(j, np.float64) for _, j in tm.slots]
+        j = [a if a.ndim == 3 else a.reshape(-1, 1, 1) for a in j]    # a scalar slot as (N, 1, 1)
+        if len(b) <= 4:                          # one kernel call for the whole term
+            k = len(b)
+            bad += _asm.term(ab, g, ld, band, r, k, *(b + [_NO_BASE] * (4 - k)), *(j + [_NO_JAC] * (4 - k)),
+                             tm.const is None)
+            continue
+        for ba, ja in zip(b, j):
+            _asm.grad(g, ba, ja, r)
+        if tm.const is None:
+            for ia in range(len(b)):
+                for ib in range(ia, len(b)):
+                    bad += _asm.pair(ab, ld, band, b[ia], b[ib], j[ia], j[ib], ia == ib)
+    assert bad == 0, "term couples frames further apart than the band"
+    idx, val = _const_entries(const, n, ld)
+    ab[idx] += val
+    return ab.reshape(n, ld).T, g, cost
+
+
+_NO_BASE, _NO_JAC = np.zeros(0, np.int64), np.zeros((0, 1, 1))      # unused slots of _asm.term
+_CONST_ENTRIES: dict = {}
+
+
+def _const_entries(const: list, n: int, ld: int) -> tuple[np.ndarray, np.ndarray]:
+    """The constant terms' summed J^T J as (indices into the column-major band, values),
+    nonzero entries only (a few diagonals; adding a zero changes no value, at most the sign
+    of a zero)."""
+    key = (tuple(const), n, ld)
+    e = _CONST_ENTRIES.get(key)
+    if e is None:
+        if len(_CONST_ENTRIES) > 256:
+            _CONST_ENTRIES.clear()
+        cs = np.broadcast_to(_const_sum(const), (ld * n,))
+        nz = np.flatnonzero(cs)
+        d, c = np.divmod(nz, n)
+        e = _CONST_ENTRIES[key] = (c * ld + d, cs[nz].copy())
+    return e
+
+
+def _const_sum(const: list) -> np.ndarray | float:
+    """The constant terms' J^T J, summed once per combination (cached)."""
+    ckey = tuple(const)
+    if ckey not in _CONST_CACHE:
+        _CONST_CACHE[ckey] = sum(_CONST_CACHE[k] for k in const) if const else 0.0
+    return _CONST_CACHE[ckey]
+
+
+def normal_equations_numpy(x: np.ndarray, pb: Problem, stage: int):
+    """`normal_equations` assembled with numpy (the reference of the compiled assembly).
+
     The indices of every entry depend only on the terms' structure (which joints of which
     frames they hold), which repeats from frame to frame: they are computed once per
     structure (`_plan`) and only the values are built per call, in the same order, so the
@@ -587,10 +662,7 @@ def normal_equations(x: np.ndarray, pb: Problem, stage: int):
         else:
             hv += _pair_values(tm, tp)
     ab = np.bincount(hi, np.concatenate(hv), minlength=size)
-    ckey = tuple(const)
-    if ckey not in _CONST_CACHE:                 # the constant terms, summed once
-        _CONST_CACHE[ckey] = sum(_CONST_CACHE[k] for k in const) if const else np.zeros(size)
-    ab += _CONST_CACHE[ckey]
+    ab += _const_sum(const)
     g = np.bincount(gi, np.concatenate(gv), minlength=n)
     return ab.reshape(band + 1, n), g, cost
 
@@ -622,18 +694,20 @@ def solve(x0: np.ndarray, pb: Problem, stage: int, iterations: int,
             costs.append(c)
             lam = max(lam * 0.3, lam0)
         prev = (x, ab, g, c, diag)
-        abd = ab[:, f0:]                         # a view; cholesky_banded copies it
+        abd = ab[:, f0:]                         # a view; dpbtrf factors a copy
         for _ in range(3):
             abd[0] = diag * (1.0 + lam) + 1e-9
-            try:
-                chol = sla.cholesky_banded(abd, lower=True, check_finite=False)
+            chol, info = _PBTRF(abd, lower=1)
+            if info == 0:
                 break
-            except np.linalg.LinAlgError:       # not positive definite: damp harder, retry
-                lam *= 100.0
+            if info < 0:
+                raise ValueError(f"dpbtrf: illegal value in argument {-info}")
+            lam *= 100.0                        # not positive definite: damp harder, retry
         else:
             break
+        sol, info = _PBTRS(chol, g[f0:], lower=1)
         step = np.zeros(x.size)
-        step[f0:] = -sla.cho_solve_banded((chol, True), g[f0:], check_finite=False)
+        step[f0:] = -sol
         step = step.reshape(x.shape)
         # A crude trust region: no joint moves more than max_step_m in one iteration.
         norm = np.linalg.norm(step, axis=-1).max()
