@@ -8,6 +8,7 @@ slow renderer slows the replay rather than losing frames.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -81,8 +82,10 @@ class RenderLoop(threading.Thread):
     """
 
     def __init__(self, width: int, height: int, emit, idle=None, lossless: bool = False,
-                 camera: OrbitCamera | None = None, idle_s: float = 0.03, name: str = "render"):
+                 camera: OrbitCamera | None = None, idle_s: float = 0.03, name: str = "render",
+                 nice: int = 0):
         super().__init__(name=name, daemon=True)
+        self.nice = int(nice)
         self.width, self.height = width, height
         self.emit, self.idle = emit, idle
         self.box = Lossless() if lossless else Mailbox()
@@ -168,7 +171,21 @@ class RenderLoop(threading.Thread):
         st["what"] = ",".join(sorted({v.what for v, _ in views})) or "none"
         return draw_text(img, overlay_lines(frame, st))
 
+    def lower_priority(self) -> None:
+        """This thread's nice value raised to self.nice (Linux: nice is per thread). Called
+        before the GL context exists, so llvmpipe's rasteriser threads, which it starts,
+        inherit it: the preview then takes only CPU time the pipeline leaves over."""
+        if self.nice <= 0 or not hasattr(os, "setpriority"):
+            return
+        tid = threading.get_native_id()
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) < self.nice:
+                os.setpriority(os.PRIO_PROCESS, tid, self.nice)
+        except OSError as e:            # a sandbox without the call: render at the process's priority
+            log.debug("render thread: cannot lower its priority (%s)", e)
+
     def run(self) -> None:
+        self.lower_priority()
         try:
             scene = Scene(self.width, self.height)
         except BaseException as e:

@@ -51,6 +51,8 @@ def parse_size(text: str, default=(1280, 720)) -> tuple[int, int]:
 class PreviewOptions:
     width: int = option(1280, "window width (preview:WIDTHxHEIGHT)", "px")
     height: int = option(720, "window height", "px")
+    nice: int = option(10, "the render thread's nice value (0..19): above the pipeline's own 0 the "
+                           "preview takes only the CPU time the capture leaves over")
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,8 @@ class VideoOptions:
     height: int = option(720, "render and output height", "px")
     side_by_side: bool = option(True, "the input video (source video:PATH) left of the render, 2D keypoints on it")
     lossless: bool | None = option(None, "render every frame (default: on with --fast, else latest wins)")
+    nice: int = option(0, "the render thread's nice value (0..19); 0: live, the file gets the pipeline's "
+                          "priority (the previews yield theirs)")
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,11 @@ class WebOptions:
     allow_remote: bool = option(False, "listen on a host beyond loopback (web:HOST:PORT); off: such a host "
                                        "is a config error, so the preview is never shown to the network by accident")
     max_clients: int = option(16, "connections served at once; the next get 503 and are closed")
+    on_demand: bool = option(True, "render and encode a frame only for a client waiting for one, as fast "
+                                   "as the clients read (none watching: nothing rendered, counted "
+                                   "`unwatched`); off: every frame the render thread has time for")
+    nice: int = option(10, "the render thread's nice value (0..19): above the pipeline's own 0 the "
+                           "preview takes only the CPU time the capture leaves over")
 
 
 class RenderSink(Sink):
@@ -83,15 +92,18 @@ class RenderSink(Sink):
     takes_people = True             # draws everyone of a people frame (stream/people.py)
     lossless = False
 
-    def __init__(self, width: int = 1280, height: int = 720, **params):
+    def __init__(self, width: int = 1280, height: int = 720, nice: int = 0, **params):
         super().__init__(**params)
         self.width, self.height = int(width), int(height)
+        if type(nice) is not int or not 0 <= nice <= 19:
+            raise ConfigError(f"{type(self).__name__}: nice must be an integer in [0, 19], not {nice!r}")
+        self.nice = nice
         self.loop: RenderLoop | None = None
         self._reported = False
 
     def setup(self) -> None:
         self.loop = RenderLoop(self.width, self.height, self.emit, idle=self.idle,
-                               lossless=self.lossless, name=f"render-{type(self).__name__}")
+                               lossless=self.lossless, name=f"render-{type(self).__name__}", nice=self.nice)
         self.loop.start()
         if not self.loop.ready.wait(20.0):
             raise ConfigError(f"{type(self).__name__}: render thread did not start in 20 s")
@@ -150,8 +162,8 @@ class PreviewSink(RenderSink):
     Closing the window stops the preview only (the run goes on, the rest is counted)."""
     Options = PreviewOptions
 
-    def __init__(self, width: int = 1280, height: int = 720, **params):
-        super().__init__(width, height, **params)
+    def __init__(self, width: int = 1280, height: int = 720, nice: int = 10, **params):
+        super().__init__(width, height, nice, **params)
         self._pg = None
         self._screen = None
         self.closed = False

@@ -9,8 +9,11 @@ elsewhere) serves:
                   pipeline's frame index of the image (the page's caption shows it)
     /stream.mjpg  the same frames as multipart/x-mixed-replace (MJPEG: VLC, ffplay, <img>)
     /stats.json   rendered, dropped, fps, clients
-Rendering is the same latest-wins render thread as the other preview sinks; a slow or
-absent browser never slows the pipeline (there is only ever one newest JPEG).
+Rendering is the same latest-wins render thread as the other preview sinks, niced (`nice`,
+10: it takes only CPU time the pipeline leaves over), and on demand (`on_demand`, the
+default): a frame is rendered and JPEG-encoded only when a client waits for a newer image,
+so the preview costs nothing while nobody watches and renders only as fast as its clients
+read. A slow or absent browser never slows the pipeline (there is only ever one newest JPEG).
 
 Strangers cannot break it (docs/preview.md):
 - it listens on loopback only, unless `allow_remote = true` (graph params, or
@@ -123,13 +126,17 @@ def parse_host_port(arg: str, default_host: str = "127.0.0.1") -> tuple[str, int
 
 
 class _Latest:
-    """The newest JPEG and its sequence number; waiters are woken on each new frame."""
+    """The newest JPEG and its sequence number; waiters are woken on each new frame.
+    on_wait() is called (lock held) when a client starts waiting for a newer JPEG than the
+    newest: the on-demand sink renders its held frame then."""
 
-    def __init__(self):
+    def __init__(self, on_wait=None):
         self.cv = threading.Condition()
         self.jpeg = b""
         self.seq = 0
         self.index = -1             # the frame index the JPEG shows
+        self.waiting = 0            # clients waiting for a newer JPEG now
+        self.on_wait = on_wait
 
     def set(self, jpeg: bytes, index: int = -1) -> None:
         with self.cv:
@@ -138,7 +145,14 @@ class _Latest:
 
     def wait_newer(self, after: int, timeout_s: float) -> tuple[int, bytes]:
         with self.cv:
-            self.cv.wait_for(lambda: self.seq > after, timeout_s)
+            if self.seq <= after:
+                self.waiting += 1
+                try:
+                    if self.on_wait is not None:
+                        self.on_wait()
+                    self.cv.wait_for(lambda: self.seq > after, timeout_s)
+                finally:
+                    self.waiting -= 1
             return self.seq, self.jpeg
 
     def newest(self) -> tuple[int, bytes, int]:
@@ -276,8 +290,8 @@ class WebSink(RenderSink):
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, width: int = 1280,
                  height: int = 720, quality: int = 80, allow_remote: bool = False,
-                 max_clients: int = MAX_CLIENTS, **params):
-        super().__init__(width, height, **params)
+                 max_clients: int = MAX_CLIENTS, on_demand: bool = True, nice: int = 10, **params):
+        super().__init__(width, height, nice, **params)
         if host not in LOOPBACK and allow_remote is not True:
             raise ConfigError(f"web:{host}:{port}: {host} is not loopback; the preview listens beyond "
                               "this machine only with allow_remote = true (--param web.allow_remote=true)")
@@ -285,7 +299,10 @@ class WebSink(RenderSink):
             raise ConfigError(f"web: max_clients must be an integer in [1, 1024], not {max_clients!r}")
         self.allow_remote, self.max_clients = allow_remote, max_clients
         self.host, self.port, self.quality = host, int(port), int(quality)
-        self.latest = _Latest()
+        self.on_demand = bool(on_demand)
+        self.latest = _Latest(self._client_waits if self.on_demand else None)
+        self._held = None               # on demand: the newest frame, not rendered (yet)
+        self._held_lock = threading.Lock()
         self.stopping = threading.Event()
         self.clients = 0
         self._server = None
@@ -342,6 +359,39 @@ class WebSink(RenderSink):
     def idle(self) -> bool:
         return self._apply_camera()
 
+    def write(self, frame) -> None:
+        """On demand: a frame is rendered only when a client waits for a newer JPEG and the
+        render thread is free (it would otherwise only replace one in its mailbox); else it
+        is held, and a held frame replaced by a newer one is counted `unwatched`. So
+        rendered + dropped + unwatched = frames written, and nobody watching costs nothing."""
+        if not self.on_demand or self.loop is None:
+            super().write(frame)
+            return
+        with self._held_lock:
+            if self.latest.waiting and self.loop.box.empty() and not self.loop._busy:
+                self._drop_held()
+                super().write(frame)
+            else:
+                self._drop_held()
+                self._held = frame
+
+    def _drop_held(self) -> None:
+        if self._held is not None:
+            self._held = None
+            self.counters["unwatched"] += 1
+
+    def _client_waits(self) -> None:
+        """A client started waiting for a newer JPEG (HTTP thread): render the held frame now."""
+        with self._held_lock:
+            frame, self._held = self._held, None
+        if frame is not None:
+            super().write(frame)
+
+    def teardown(self) -> None:
+        with self._held_lock:           # the end: the held frame was never shown
+            self._drop_held()
+        super().teardown()
+
     def emit(self, img: np.ndarray, frame) -> None:
         self._apply_camera()
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
@@ -350,7 +400,8 @@ class WebSink(RenderSink):
 
     def stats(self) -> dict:
         st = self.loop.stats() if self.loop else {}
-        return {**st, "seq": self.latest.seq, "clients": self.clients}
+        return {**st, "seq": self.latest.seq, "clients": self.clients,
+                "unwatched": int(self.counters.get("unwatched", 0))}
 
     def close(self) -> None:
         self.stopping.set()

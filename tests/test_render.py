@@ -302,3 +302,30 @@ def test_hud_says_no_rate_before_there_is_one():
     f = walk_frames(1)[0]
     assert "0.0 fps" not in overlay_lines(f, {"render_fps": 0.0, "input_fps": 0.0})[1]
     assert "render  30.0 fps" in overlay_lines(f, {"render_fps": 30.0, "input_fps": 0.0})[1]
+
+
+def _nice_of(tid: int) -> int:
+    with open(f"/proc/self/task/{tid}/stat") as fh:
+        return int(fh.read().rsplit(")", 1)[1].split()[16])      # field 19: nice
+
+
+def test_render_thread_and_its_rasteriser_threads_run_niced():
+    """nice=10: the render thread (and llvmpipe's threads, started by its GL context) yield
+    the cores to the pipeline; the caller's thread keeps its priority."""
+    from planted.render.loop import RenderLoop
+    before = set(os.listdir("/proc/self/task"))
+    loop = RenderLoop(W, H, emit=lambda *_: None, nice=10)
+    loop.start()
+    try:
+        assert loop.ready.wait(20) and loop.error is None
+        assert _nice_of(loop.native_id) == 10
+        assert _nice_of(threading.get_native_id()) == 0
+        started = [int(t) for t in set(os.listdir("/proc/self/task")) - before]
+        assert started and all(_nice_of(t) >= 10 for t in started)   # Mesa's disk-cache thread: 19
+    finally:
+        loop.stop()
+
+
+def test_render_sink_nice_is_checked():
+    with pytest.raises(ConfigError, match="nice must be an integer"):
+        PreviewSink(640, 360, nice=25)

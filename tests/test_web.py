@@ -44,6 +44,7 @@ class Feeder(threading.Thread):
     def __init__(self, sink, fps=30.0):
         super().__init__(daemon=True)
         self.sink, self.fps, self.stop = sink, fps, threading.Event()
+        self.written = 0
 
     def run(self):
         frames = walk_frames(60, fps=self.fps, speed_mps=0.6)
@@ -54,6 +55,7 @@ class Feeder(threading.Thread):
             f.stamp("source")
             self.sink.write(f)
             i += 1
+            self.written = i
             time.sleep(1 / self.fps)
 
 
@@ -81,10 +83,11 @@ def test_http_endpoints_serve_new_frames(web):
     assert int(h2["X-Frame-Seq"]) > seq
     assert h["X-Frame-Index"] == "2" and h2["X-Frame-Index"] == "4"   # the caption shows the image's frame
     stats = json.loads(_get(base + "stats.json")[2])
-    # Latest wins: every frame written was either rendered or counted as dropped.
+    # Latest wins, on demand: every frame written was rendered, or counted as dropped (replaced
+    # in the render mailbox) or unwatched (replaced while no client waited).
     web.flush()
     stats = json.loads(_get(base + "stats.json")[2])
-    assert stats["rendered"] + stats["dropped"] == 4 and stats["rendered"] >= 2
+    assert stats["rendered"] + stats["dropped"] + stats["unwatched"] == 4 and stats["rendered"] >= 2
     req = urllib.request.Request(base + "camera", data=b'{"dx": 30, "zoom": 1}', method="POST",
                                  headers={"Content-Type": "application/json"})
     assert urllib.request.urlopen(req, timeout=5).status == 204
@@ -218,3 +221,43 @@ def test_page_in_headless_chromium_shows_changing_frames(web, tmp_path):
         cdp.close()
         feeder.stop.set()
         feeder.join()
+
+
+def test_on_demand_renders_only_what_a_reader_takes(web):
+    """No client: nothing rendered (counted unwatched). A reader that long-polls like the
+    page, slower than the stream: about one render per image it takes, not per frame."""
+    feeder = Feeder(web, fps=60.0)
+    feeder.start()
+    try:
+        time.sleep(0.5)
+        assert web.loop.rendered == 0 and web.counters["unwatched"] > 10
+        seq, taken, t_end = 0, 0, time.monotonic() + 1.5
+        while time.monotonic() < t_end:
+            code, h, jpg = _get(web.url + f"frame.jpg?after={seq}")
+            assert code == 200 and jpg[:2] == b"\xff\xd8"
+            seq, taken = int(h["X-Frame-Seq"]), taken + 1
+            time.sleep(0.1)                                 # a slow reader: ~8 images/s
+    finally:
+        feeder.stop.set()
+        feeder.join()
+    web.flush()
+    assert taken >= 5
+    assert web.loop.rendered <= taken + 2, f"{web.loop.rendered} renders for {taken} images read"
+    assert feeder.written > 4 * taken                       # the stream ran far faster than the reader
+    stats = json.loads(_get(web.url + "stats.json")[2])
+    held = int(web._held is not None)                       # the newest, counted at teardown
+    assert stats["rendered"] + stats["dropped"] + stats["unwatched"] + held == feeder.written
+
+
+def test_on_demand_off_renders_unwatched(tmp_path):
+    sink = WebSink("127.0.0.1", 0, width=320, height=180, on_demand=False)
+    sink.setup()
+    feeder = Feeder(sink)
+    feeder.start()
+    try:
+        time.sleep(0.5)
+    finally:
+        feeder.stop.set()
+        feeder.join()
+        sink.teardown()
+    assert sink.counters["rendered"] > 3 and sink.counters["unwatched"] == 0
