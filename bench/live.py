@@ -1,13 +1,16 @@
-"""Live headroom: a 30 fps camera-like source into the web preview, VMC and an MCAP recording,
-against the same graph without the preview, in one command.
+"""Live headroom: a 30 fps camera-like source into the web preview (watched by a real client),
+VMC and an MCAP recording, against the same graph without the preview, in one command.
 
-    .venv/bin/python bench/live.py [--fps 30] [--frames 300] [--repeat 1]
+    .venv/bin/python bench/live.py [--fps 30] [--frames 300] [--repeat 1] [--levers]
 
 Source: ../shared/data/video/hybrik_taiji.mp4 (1280x720) played at --fps (the video source's
-pace_fps), pose models as in a live run; the standard graph source -> cleanup -> contacts ->
-recon -> sinks, processes mode, live flow (latest wins: a frame a node cannot take in time
-is dropped and counted). Sinks: web:0 (the preview, rendered and JPEG-encoded per frame),
-vmc:127.0.0.1:PORT (a UDP socket in this process receives every datagram), mcap:FILE.
+pace_fps, skip_late), pose models as in a live run; the standard graph source -> cleanup ->
+contacts -> recon -> sinks, processes mode, live flow (latest wins: a frame a node cannot
+take in time is dropped and counted). Sinks: web:127.0.0.1:PORT (the preview at its
+defaults), vmc:127.0.0.1:PORT (a UDP socket in this process receives every datagram),
+mcap:FILE. A preview nobody watches is not the target: a reader thread in this process
+long-polls /frame.jpg?after=SEQ on one keep-alive connection, as the page does, and checks
+each image is a JPEG (its CPU is counted with the run's; it does not decode the images).
 Per run:
   drops      frames dropped anywhere in the graph plus frames the source skipped (it plays the
              video like a camera, skip_late: a frame it has no time for is dropped and
@@ -17,18 +20,29 @@ Per run:
              capture hop, monotonic, is stamped by the source when it reads the image);
              the receiver adds loopback only (its arrival times, relative to the frame
              schedule, give the spread: p99 - p50 of arrival - (first arrival + t))
-  CPU        user + system time of the run's processes (supervisor and nodes) from 3 s after
-             the start (start-up done) to the source's last frame, as % of two cores
---levers adds a run with two of the issue's levers: the landmark model `auto` (the lite
-model for a second after the source read a frame late, else full: `--param source.model=auto`;
-docs/speed.md gives lite's difference from full) and the preview rendered at 640x360
-(`--param web.width=640 --param web.height=360`).
+  CPU        user + system time of the run's processes (supervisor and nodes, this process's
+             receiver and reader threads) from 3 s after the start (start-up done) to the
+             source's last frame, as % of two cores
+  ms/frame   that CPU time per frame the VMC receiver got in the window (less load-dependent
+             than the %: a starved source reads fewer frames)
+  img/s      images the reader got per second over the same window (the preview as watched)
+and, below the table, where the latency goes: p50 of each step between consecutive hop
+stamps (a node's emit to the next node's emit = that hop + the next node's process()), from
+the VMC sink's latency_breakdown.
+--levers adds: the preview unwatched (no reader: on demand, it renders nothing), the preview
+rendering every frame it can (on_demand=false, not niced: what the preview did before), and
+model `auto` (the lite landmark model for a second after the source read a frame late) with
+the preview at 640x360.
 Targets (issue 14): zero drops, latency p99 <= 50 ms, CPU <= 75 % of two cores.
 """
 from __future__ import annotations
 
 import argparse
+import collections
+import http.client
 import os
+import re
+import socket
 import sys
 import tempfile
 import threading
@@ -58,36 +72,106 @@ class Receiver(LoopbackReceiver):
         return out
 
 
-def tree_ticks(root: int) -> int:
-    """CPU clock ticks (user + system) of root and its live children."""
-    total = 0
+def _node_name(pid: int, root: int) -> str:
+    """The node a process runs (a fresh interpreter's plan JSON names it), else 'supervisor'."""
+    if pid == root:
+        return "supervisor+bench"
+    try:
+        with open(f"/proc/{pid}/cmdline") as fh:
+            m = re.search(r'"name": ?"([^"]+)"', fh.read())
+    except OSError:
+        return f"pid {pid}"
+    return m.group(1) if m else f"pid {pid}"
+
+
+def tree_threads(root: int) -> dict:
+    """(node, thread name) -> CPU clock ticks (user + system) of root and its live children,
+    thread by thread (/proc/PID/task); numbered threads (llvmpipe-0, ZMQbg/IO/0) summed."""
+    out: dict = collections.Counter()
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
         try:
             with open(f"/proc/{entry}/stat") as fh:
                 st = fh.read().rsplit(")", 1)[1].split()
-        except OSError:
+            pid, ppid = int(entry), int(st[1])
+            if pid != root and ppid != root:
+                continue
+            node = _node_name(pid, root)
+            for tid in os.listdir(f"/proc/{entry}/task"):
+                with open(f"/proc/{entry}/task/{tid}/stat") as fh:
+                    raw = fh.read()
+                comm = re.sub(r"[-/:]?\d+$", "", raw.split("(", 1)[1].rsplit(")", 1)[0])
+                f = raw.rsplit(")", 1)[1].split()
+                out[(node, "main" if tid == entry else comm)] += int(f[11]) + int(f[12])
+        except OSError:              # a process or thread that ended while we read
             continue
-        pid, ppid = int(entry), int(st[1])
-        if pid == root or ppid == root:
-            total += int(st[11]) + int(st[12])
-    return total
+    return out
 
 
-def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "full",
-            preview_size: tuple[int, int] = (1280, 720)) -> dict:
+def tree_ticks(root: int) -> int:
+    """CPU clock ticks (user + system) of root and its live children."""
+    return sum(tree_threads(root).values())
+
+
+class Reader(threading.Thread):
+    """A preview client like the page: long-polls /frame.jpg?after=SEQ on one keep-alive
+    connection until stopped; counts the JPEG images it got (arrival monotonic s)."""
+
+    def __init__(self, port: int):
+        super().__init__(daemon=True)
+        self.port, self.stop, self.got, self.bad = port, threading.Event(), [], 0
+
+    def run(self) -> None:
+        seq, conn = 0, None
+        while not self.stop.is_set():
+            try:
+                if conn is None:
+                    conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=5)
+                conn.request("GET", f"/frame.jpg?after={seq}")
+                r = conn.getresponse()
+                body = r.read()
+                if r.status == 200:
+                    seq = int(r.getheader("X-Frame-Seq"))
+                    if body[:2] == b"\xff\xd8":
+                        self.got.append(time.monotonic())
+                    else:
+                        self.bad += 1
+            except (OSError, http.client.HTTPException):   # not listening yet, or the run ended
+                if conn is not None:
+                    conn.close()
+                conn = None
+                time.sleep(0.05)
+        if conn is not None:
+            conn.close()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bool = True,
+            model: str = "full") -> dict:
+    """preview: None (no web sink) or the web sink's params ({} = its defaults)."""
     from planted.stream.graphs import standard_graph
     from planted.stream.runner import run_graph
     from planted.stream.paths import SHARED_DATA
     video = SHARED_DATA / "video" / "hybrik_taiji.mp4"
     rx = Receiver()
     rx.start()
-    sinks = (["web:0"] if preview else []) + [f"vmc:127.0.0.1:{rx.port}", f"mcap:{tmp / 'live.mcap'}"]
-    params = {"source": {"pace_fps": fps, "max_frames": frames, "model": model, "skip_late": True}}
-    if preview:
-        params["web"] = {"width": preview_size[0], "height": preview_size[1]}
+    web_port = free_port()
+    sinks = ([f"web:127.0.0.1:{web_port}"] if preview is not None else []) + \
+        [f"vmc:127.0.0.1:{rx.port}", f"mcap:{tmp / 'live.mcap'}"]
+    params = {"source": {"pace_fps": fps, "max_frames": frames, "model": model, "skip_late": True},
+              "vmc": {"latency_breakdown": True}}
+    if preview is not None:
+        params["web"] = dict(preview)
     g = standard_graph(f"video:{video}", sinks, params)
+    rd = Reader(web_port) if preview is not None and reader else None
+    if rd is not None:
+        rd.start()
     cpu: dict = {}
     t_start = time.monotonic()
 
@@ -95,12 +179,16 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "ful
         t_a = t_start + 3.0
         t_b = t_start + frames / fps - 0.5          # before the last frame (start-up ~1 s: bench/start.py)
         time.sleep(max(0.0, t_a - time.monotonic()))
-        a, ta = tree_ticks(os.getpid()), time.monotonic()
+        ta_thr, ta = tree_threads(os.getpid()), time.monotonic()
         time.sleep(max(0.5, t_b - time.monotonic()))
-        b, tb = tree_ticks(os.getpid()), time.monotonic()
+        tb_thr, tb = tree_threads(os.getpid()), time.monotonic()
+        a, b = sum(ta_thr.values()), sum(tb_thr.values())
+        cpu["threads"] = {k: 100.0 * (v - ta_thr.get(k, 0)) / TICK / (tb - ta) for k, v in tb_thr.items()}
         # a node that ended between the samples takes its ticks along: no figure then
         cpu["pct"] = 100.0 * (b - a) / TICK / (tb - ta) / CORES if b >= a else float("nan")
+        cpu["s"] = (b - a) / TICK
         cpu["window_s"] = tb - ta
+        cpu["window"] = (ta, tb)
     th = threading.Thread(target=sample, daemon=True)
     th.start()
     res = run_graph(g, mode="processes", fast=False)
@@ -108,19 +196,45 @@ def one_run(fps: float, frames: int, preview: bool, tmp: Path, model: str = "ful
     time.sleep(0.2)
     rx.stop.set()
     rx.join(1)
+    if rd is not None:
+        rd.stop.set()
+        rd.join(6)
     got = rx.frames()
     vmc = res.nodes.get("vmc", {}).get("counters", {})
     src = res.nodes.get("source", {}).get("counters", {})
     arr = np.array([a for a, _ in got], np.float64)
     ts = np.array([t for _, t in got], np.float64)
     spread = (arr - arr[0]) * 1e-9 - (ts - ts[0]) if len(got) else np.zeros(1)
+    steps = [(k[4:-len("_p50_us")], v / 1e3, vmc.get(k[:-len("_p50_us")] + "_p99_us", 0) / 1e3)
+             for k, v in vmc.items() if k.startswith("lat_") and k.endswith("_p50_us")]
+    img_s, ms_per_frame = float("nan"), float("nan")
+    if "window" in cpu:
+        ta, tb = (int(v * 1e9) for v in cpu["window"])     # the receiver's clock: monotonic ns
+        n = sum(ta <= t < tb for t, _ in got)
+        ms_per_frame = 1e3 * cpu["s"] / n if n and cpu["s"] >= 0 else float("nan")
+        if rd is not None:
+            img_s = sum(cpu["window"][0] <= t < cpu["window"][1] for t in rd.got) / cpu["window_s"]
+    web = res.nodes.get("web", {}).get("counters", {})
     return {"drops": res.total("drops") + int(src.get("skipped", 0)), "late": int(src.get("late", 0)),
             "received": len(got),
             "frames": frames, "p50": vmc.get("e2e_latency_p50_us", 0) / 1e3,
             "p99": vmc.get("e2e_latency_p99_us", 0) / 1e3,
             "spread_ms": float(np.percentile(spread, 99) - np.percentile(spread, 50)) * 1e3,
             "cpu": cpu.get("pct", float("nan")), "cpu_window_s": cpu.get("window_s", 0.0),
-            "exit": res.exit_code}
+            "img_s": img_s, "ms_frame": ms_per_frame, "steps": steps, "bad_images": rd.bad if rd is not None else 0,
+            "rendered": int(web.get("rendered", 0)), "threads": cpu.get("threads", {}), "exit": res.exit_code}
+
+
+ROWS = {   # name -> (preview params or None, reader, model)
+    "vmc + mcap (no preview)": (None, False, "full"),
+    "web + vmc + mcap": ({}, True, "full"),                  # the target graph, defaults, watched
+}
+LEVERS = {
+    "web unwatched": ({}, False, "full"),
+    "web every frame": ({"on_demand": False, "nice": 0}, True, "full"),
+    "web 960x540": ({"width": 960, "height": 540}, True, "full"),
+    "auto, web 640x360": ({"width": 640, "height": 360}, True, "auto"),
+}
 
 
 def main(argv=None) -> int:
@@ -129,34 +243,48 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--levers", action="store_true",
-                    help="a third run: model auto (lite while the source runs late) and the preview at 640x360")
+                    help="more rows: the preview unwatched, rendering every frame, model auto + 640x360")
+    ap.add_argument("--only", action="append", default=[], metavar="ROW",
+                    help="run only these rows (names as printed; the no-preview baseline always runs)")
+    ap.add_argument("--threads", type=int, default=0, metavar="N",
+                    help="print the N threads (per node process) that took the most CPU in each run")
     a = ap.parse_args(argv)
     print(f"live bench: hybrik_taiji.mp4 paced at {a.fps:g} fps, {a.frames} frames; load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared: timings are noisy)")
+    table = {**ROWS, **(LEVERS if a.levers else {})}
+    if a.only:
+        table = {k: v for k, v in table.items() if k in a.only or v[0] is None}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(a.repeat):
-            for preview in (False, True):
-                r = one_run(a.fps, a.frames, preview, Path(tmp))
-                r["name"] = "web + vmc + mcap" if preview else "vmc + mcap (no preview)"
-                rows.append(r)
-            if a.levers:
-                r = one_run(a.fps, a.frames, True, Path(tmp), "auto", (640, 360))
-                r["name"] = "auto, web 640x360 + ..."
+        for _ in range(a.repeat):                     # interleaved: every row once per round
+            for name, (preview, reader, model) in table.items():
+                r = one_run(a.fps, a.frames, Path(tmp), preview, reader, model)
+                r["name"], r["load"] = name, os.getloadavg()[0]
                 rows.append(r)
     print(f"\n{'sinks':24s} {'drops':>5s} {'late':>5s} {'recv':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
-          f"{'spread ms':>9s} {'CPU %':>6s}  exit")
+          f"{'spread ms':>9s} {'CPU %':>6s} {'ms/frame':>8s} {'img/s':>6s} {'load':>5s}  exit")
     for r in rows:
         print(f"{r['name']:24s} {r['drops']:5d} {r['late']:5d} {r['received']:4d}/{r['frames']:<4d} "
-              f"{r['p50']:7.1f} {r['p99']:7.1f} {r['spread_ms']:9.1f} {r['cpu']:6.1f}  {r['exit']}")
+              f"{r['p50']:7.1f} {r['p99']:7.1f} {r['spread_ms']:9.1f} {r['cpu']:6.1f} {r['ms_frame']:8.1f} {r['img_s']:6.1f} "
+              f"{r['load']:5.1f}  {r['exit']}")
+    print("\nwhere the latency goes (p50 / p99 ms of each step, capture -> VMC datagram):")
+    for r in rows:
+        print(f"  {r['name']:24s} " + "  ".join(f"{k} {a:.1f}/{b:.1f}" for k, a, b in r["steps"]))
+    if a.threads:
+        print("\nwhere the CPU goes (% of one core, per node process and thread, the steady window):")
+        for r in rows:
+            top = sorted(r["threads"].items(), key=lambda kv: -kv[1])[:a.threads]
+            print(f"  {r['name']:24s} " + ", ".join(f"{n}/{t} {v:.1f}" for (n, t), v in top if v >= 0.05))
     ok = True
     for r in rows:
-        if "web" not in r["name"]:
+        if r["name"] != "web + vmc + mcap":
             continue
-        met = r["drops"] == 0 and r["p99"] <= 50 and r["cpu"] <= 75
-        ok &= met or r["name"].startswith("auto")            # the default graph decides the exit status
-        print(f"targets for {r['name']!r} (0 drops, p99 <= 50 ms, CPU <= 75 % of {CORES} cores): "
-              f"{'met' if met else 'MISSED'}")
+        if r["bad_images"]:
+            print(f"the reader got {r['bad_images']} responses that were not JPEG images")
+        met = r["drops"] == 0 and r["p99"] <= 50 and r["cpu"] <= 75 and r["img_s"] > 0
+        ok &= met                                     # the default graph decides the exit status
+        print(f"targets for {r['name']!r} (0 drops, p99 <= 50 ms, CPU <= 75 % of {CORES} cores, "
+              f"watched): {'met' if met else 'MISSED'}")
     return 0 if ok else 1
 
 

@@ -205,6 +205,8 @@ class VmcOptions:
     port: int = option(DEFAULT_PORT, "the receiver's UDP port (39539: the VMC default)")
     max_datagram_bytes: int = option(MAX_DATAGRAM_BYTES, "bundle size limit: 1472 avoids IP fragmentation "
                                      "on Ethernet; on loopback up to 65507 sends one datagram per frame", "bytes")
+    latency_breakdown: bool = option(False, "a diagnostic: p50/p99 of each step from capture to the datagram "
+                                            "(between consecutive hop stamps) in the counters at the end")
 
 
 class VmcSink(Sink):
@@ -215,8 +217,9 @@ class VmcSink(Sink):
     reads = (("joints",),)
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-                 max_datagram_bytes: int = MAX_DATAGRAM_BYTES, **params):
+                 max_datagram_bytes: int = MAX_DATAGRAM_BYTES, latency_breakdown: bool = False, **params):
         super().__init__(**params)
+        self.breakdown: dict | None = {} if latency_breakdown else None   # "a>b" -> deque of ns
         self.addr = (host, int(port))
         self.max_bytes = int(max_datagram_bytes)
         if not 64 <= self.max_bytes <= 65507:
@@ -276,6 +279,18 @@ class VmcSink(Sink):
             self.counters["tracking_bad"] += 1
         if frame.hops:
             self.latency_ns.append(sent - int(frame.hops[0][1]))
+            if self.breakdown is not None:
+                self._split(frame.hops, sent)
+
+    def _split(self, hops: list, sent_ns: int) -> None:
+        """Each step between consecutive stamps: a node's emit to the next one's emit is the
+        hop (queue, transport, decode) plus that node's process(); the last step ends here."""
+        steps = [(str(n), int(t)) for n, t in hops] + [("vmc", sent_ns)]
+        for (a, ta), (b, tb) in zip(steps, steps[1:]):
+            q = self.breakdown.get(f"{a}>{b}")
+            if q is None:
+                q = self.breakdown[f"{a}>{b}"] = collections.deque(maxlen=100_000)
+            q.append(tb - ta)
 
     def latency_ms(self) -> dict:
         """p50/p99/max of source emit (first hop, monotonic) -> last datagram sent, in ms."""
@@ -290,6 +305,10 @@ class VmcSink(Sink):
         if lat:
             self.counters["e2e_latency_p50_us"] = int(lat["p50"] * 1000)
             self.counters["e2e_latency_p99_us"] = int(lat["p99"] * 1000)
+        for step, q in (self.breakdown or {}).items():
+            a = np.array(q, np.float64)
+            self.counters[f"lat_{step}_p50_us"] = int(np.percentile(a, 50) / 1e3)
+            self.counters[f"lat_{step}_p99_us"] = int(np.percentile(a, 99) / 1e3)
         if self.sock is not None:
             self.sock.close()
             self.sock = None

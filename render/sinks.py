@@ -73,8 +73,9 @@ class WebOptions:
     host: str = option("127.0.0.1", "where to listen (web:[HOST:]PORT); another host than loopback "
                                     "shows the preview to the network")
     port: int = option(8080, "TCP port; 0 picks a free one")
-    width: int = option(1280, "render width", "px")
-    height: int = option(720, "render height", "px")
+    width: int = option(960, "render width: 960x540 costs about 60 % of 1280x720's CPU per image "
+                             "(render + JPEG, docs/preview.md); the page scales it", "px")
+    height: int = option(540, "render height", "px")
     quality: int = option(80, "JPEG quality 1..100: lower is lighter on a slow link")
     allow_remote: bool = option(False, "listen on a host beyond loopback (web:HOST:PORT); off: such a host "
                                        "is a config error, so the preview is never shown to the network by accident")

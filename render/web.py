@@ -288,8 +288,8 @@ class WebSink(RenderSink):
     served at once."""
     Options = WebOptions
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, width: int = 1280,
-                 height: int = 720, quality: int = 80, allow_remote: bool = False,
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080, width: int = 960,
+                 height: int = 540, quality: int = 80, allow_remote: bool = False,
                  max_clients: int = MAX_CLIENTS, on_demand: bool = True, nice: int = 10, **params):
         super().__init__(width, height, nice, **params)
         if host not in LOOPBACK and allow_remote is not True:

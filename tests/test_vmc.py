@@ -324,6 +324,26 @@ def test_spec_parsing_and_latency():
     assert sink.counters["e2e_latency_p99_us"] >= sink.counters["e2e_latency_p50_us"] > 0
 
 
+def test_latency_breakdown_splits_capture_to_datagram_by_hop():
+    rx = UdpReceiver()
+    try:
+        frames = walk_frames(10)
+        for f in frames:
+            t = time.monotonic_ns()
+            f.hops = [("source.capture", t - 14_000_000), ("source", t - 4_000_000), ("recon", t)]
+        sink = _send(frames, rx.port, latency_breakdown=True)
+        plain = _send(frames[:2], rx.port)
+    finally:
+        rx.close()
+    c = sink.counters
+    assert c["lat_source.capture>source_p50_us"] == 10_000 and c["lat_source>recon_p99_us"] == 4_000
+    assert 0 < c["lat_recon>vmc_p50_us"] <= c["lat_recon>vmc_p99_us"] < 1_000_000
+    # the steps add up to the end-to-end figure (to the us of each step's rounding)
+    assert abs(c["lat_source.capture>source_p50_us"] + c["lat_source>recon_p50_us"]
+               + c["lat_recon>vmc_p50_us"] - c["e2e_latency_p50_us"]) <= 3 + c["lat_recon>vmc_p99_us"]
+    assert not any(k.startswith("lat_") for k in plain.counters)
+
+
 def test_send_errors_are_counted_not_raised():
     sink = VmcSink("127.0.0.1", 9)
     sink.setup()
