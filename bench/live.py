@@ -30,9 +30,10 @@ and, below the table, where the latency goes: p50 of each step between consecuti
 stamps (a node's emit to the next node's emit = that hop + the next node's process()), from
 the VMC sink's latency_breakdown.
 --levers adds: the preview unwatched (no reader: on demand, it renders nothing), the preview
-rendering every frame it can (on_demand=false, not niced: what the preview did before), and
-model `auto` (the lite landmark model for a second after the source read a frame late) with
-the preview at 640x360.
+as it was before (1280x720, every frame it can, not niced: on_demand=false nice=0), the
+preview at 1280x720 (on demand, niced), and model `auto` (the lite landmark model for a
+second after the source read a frame late) with the preview at 640x360. Defaults of the
+preview (docs/preview.md): 960x540, on demand, nice 10.
 Targets (issue 14): zero drops, latency p99 <= 50 ms, CPU <= 75 % of two cores.
 """
 from __future__ import annotations
@@ -153,8 +154,9 @@ def free_port() -> int:
 
 
 def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bool = True,
-            model: str = "full") -> dict:
-    """preview: None (no web sink) or the web sink's params ({} = its defaults)."""
+            source: dict | None = None) -> dict:
+    """preview: None (no web sink) or the web sink's params ({} = its defaults); source:
+    the video source's params beyond the bench's own (model, threads)."""
     from planted.stream.graphs import standard_graph
     from planted.stream.runner import run_graph
     from planted.stream.paths import SHARED_DATA
@@ -164,7 +166,7 @@ def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bo
     web_port = free_port()
     sinks = ([f"web:127.0.0.1:{web_port}"] if preview is not None else []) + \
         [f"vmc:127.0.0.1:{rx.port}", f"mcap:{tmp / 'live.mcap'}"]
-    params = {"source": {"pace_fps": fps, "max_frames": frames, "model": model, "skip_late": True},
+    params = {"source": {"pace_fps": fps, "max_frames": frames, "skip_late": True, **(source or {})},
               "vmc": {"latency_breakdown": True}}
     if preview is not None:
         params["web"] = dict(preview)
@@ -225,15 +227,17 @@ def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bo
             "rendered": int(web.get("rendered", 0)), "threads": cpu.get("threads", {}), "exit": res.exit_code}
 
 
-ROWS = {   # name -> (preview params or None, reader, model)
-    "vmc + mcap (no preview)": (None, False, "full"),
-    "web + vmc + mcap": ({}, True, "full"),                  # the target graph, defaults, watched
+ROWS = {   # name -> (preview params or None, reader, source params)
+    "vmc + mcap (no preview)": (None, False, {}),
+    "web + vmc + mcap": ({}, True, {}),                      # the target graph, defaults, watched
 }
 LEVERS = {
-    "web unwatched": ({}, False, "full"),
-    "web every frame": ({"on_demand": False, "nice": 0}, True, "full"),
-    "web 960x540": ({"width": 960, "height": 540}, True, "full"),
-    "auto, web 640x360": ({"width": 640, "height": 360}, True, "auto"),
+    "web unwatched": ({}, False, {}),
+    "web as before": ({"on_demand": False, "nice": 0, "width": 1280, "height": 720}, True, {}),
+    "web 1280x720": ({"width": 1280, "height": 720}, True, {}),
+    "auto, web 640x360": ({"width": 640, "height": 360}, True, {"model": "auto"}),
+    "pose 2 threads, web": ({}, True, {"threads": 2}),
+    "pose 1 thread, web": ({}, True, {"threads": 1}),
 }
 
 
@@ -243,7 +247,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--levers", action="store_true",
-                    help="more rows: the preview unwatched, rendering every frame, model auto + 640x360")
+                    help="more rows: the preview unwatched, as before, at 1280x720, model auto + 640x360")
     ap.add_argument("--only", action="append", default=[], metavar="ROW",
                     help="run only these rows (names as printed; the no-preview baseline always runs)")
     ap.add_argument("--threads", type=int, default=0, metavar="N",
@@ -257,8 +261,8 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(a.repeat):                     # interleaved: every row once per round
-            for name, (preview, reader, model) in table.items():
-                r = one_run(a.fps, a.frames, Path(tmp), preview, reader, model)
+            for name, (preview, reader, source) in table.items():
+                r = one_run(a.fps, a.frames, Path(tmp), preview, reader, source)
                 r["name"], r["load"] = name, os.getloadavg()[0]
                 rows.append(r)
     print(f"\n{'sinks':24s} {'drops':>5s} {'late':>5s} {'recv':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "

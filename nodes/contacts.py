@@ -70,13 +70,16 @@ class Hysteresis:
 
 def open_session(path, threads: int = 1):
     """A CPU onnxruntime session as every model here runs (pose and contacts): `threads`
-    intra-op, sequential, warnings off."""
+    intra-op (not spinning), sequential, warnings off."""
     import onnxruntime as ort
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.log_severity_level = 3
+    # with threads > 1, pool threads sleep between runs instead of spinning: a spinning pool
+    # burnt 22 ms of CPU per pose frame against 13 (docs/speed.md, live headroom)
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 

@@ -218,3 +218,14 @@ def test_sports2d_performer_is_lost_not_switched(pose):
         assert r.track == res[0].track
         if r.tracking == "lost":
             assert not r.found and not r.keypoints2d[:, 2].any()
+
+
+def test_pose_sessions_with_two_threads_do_not_spin():
+    """Pool threads that spin between runs burnt ~70 % more CPU per frame (docs/speed.md);
+    with threads = 2 the output is the same bits as with 1 (checked on the taiji video)."""
+    from planted.nodes.contacts import open_session
+    from planted.nodes.pose import DETECTOR_MODEL, MODELS
+    sess = open_session(MODELS / DETECTOR_MODEL, threads=2)
+    opts = sess.get_session_options()
+    assert opts.intra_op_num_threads == 2
+    assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
