@@ -53,7 +53,9 @@ def load_intrinsics(path: str | Path, width: int, height: int) -> Camera:
 class PoseOptions:
     model: str = option("full", "BlazePose landmark model: full, lite (faster, less accurate), or auto "
                                 "(a paced video: lite for a second after a frame it read late, else full)")
-    threads: int = option(1, "onnxruntime threads for pose (1: predictable latency on 2 cores)")
+    threads: int | str = option("auto", "onnxruntime threads for pose; auto: 2 live (the frame's pose on "
+                                        "both cores: a shorter path to the output), 1 with --fast (the "
+                                        "other core runs the rest of the graph); same output either way")
     max_frames: int | None = option(None, "stop after this many frames (none: to the end)", "frames")
     person: int = option(0, "which person is the performer at the start: 0 the most prominent "
                             "(largest, most central), 1 the next, ... (docs/pose.md)")
@@ -97,7 +99,7 @@ class PoseSource(Source):
     emits = ("keypoints2d", "keypoints3d")
 
     def __init__(self, *, model: str = "full", hfov_deg: float = DEFAULT_HFOV_DEG,
-                 calib: str | None = None, threads: int = 1, max_frames: int | None = None,
+                 calib: str | None = None, threads: int | str = "auto", max_frames: int | None = None,
                  person: int = 0, max_speed: float = 6.0, max_lost_s: float = 1.0,
                  people: int = 1, detect_every: int = 5, estimator: BlazePose | None = None):
         super().__init__()
@@ -107,6 +109,8 @@ class PoseSource(Source):
             raise ConfigError(f"people must be an integer in [1, {MAX_PEOPLE}], not {people!r}")
         if type(detect_every) is not int or detect_every < 1:
             raise ConfigError(f"detect_every must be an integer >= 1, not {detect_every!r}")
+        if threads != "auto" and (type(threads) is not int or not 1 <= threads <= 64):
+            raise ConfigError(f"threads must be auto or an integer in [1, 64], not {threads!r}")
         self.people, self.detect_every = people, detect_every
         self.multi: MultiPose | None = None
         if not (max_speed > 0 and max_lost_s > 0):
@@ -118,6 +122,14 @@ class PoseSource(Source):
         self.camera: Camera | None = None
         self.source_id = ""
 
+    def pose_threads(self) -> int:
+        """threads "auto": 2 for a live stream, where one frame's pose on both cores shortens
+        the path to the output (the pool sleeps between runs: no more CPU per frame, the same
+        output bits; docs/speed.md), 1 for a lossless replay, which wants throughput."""
+        if self.threads != "auto":
+            return int(self.threads)
+        return 1 if getattr(self, "fast", False) else 2
+
     def _intrinsics(self, width: int, height: int) -> Camera:
         if self.calib:
             return load_intrinsics(self.calib, width, height)
@@ -125,7 +137,7 @@ class PoseSource(Source):
 
     def setup(self) -> None:
         if self.pose is None:
-            self.pose = BlazePose(self.model, threads=self.threads)
+            self.pose = BlazePose(self.model, threads=self.pose_threads())
         fps = float(getattr(self, "fps", 0.0) or 30.0)     # the gate is per frame
         self.pose.person, self.pose.fps = self.tracking["person"], fps
         self.pose.max_speed, self.pose.max_lost_s = self.tracking["max_speed"], self.tracking["max_lost_s"]

@@ -250,3 +250,14 @@ def test_truncated_video_is_rejected_and_counted(tmp_path, pose):
     assert 5 <= len(frames) < 20
     assert src.counters["rejected"] == 1
     assert src.counters["unreadable_frames"] == 20 - len(frames)
+
+
+def test_pose_threads_auto_is_two_live_and_one_for_a_replay(tmp_path):
+    from planted.stream.errors import ConfigError
+    clip = tmp_path / "clip.mp4"
+    clip.write_bytes(b"")                   # never opened here: only the thread count is asked
+    assert VideoSource(str(clip)).pose_threads() == 2
+    assert VideoSource(str(clip), fast=True).pose_threads() == 1
+    assert VideoSource(str(clip), fast=True, threads=3).pose_threads() == 3
+    with pytest.raises(ConfigError, match="threads must be auto or an integer"):
+        VideoSource(str(clip), threads="two")
