@@ -40,6 +40,27 @@ _NOT_FOOT = np.ones(len(NAMES), bool)       # (P,) joints drawn as plain spheres
 _NOT_FOOT[FOOT_POINT_INDEX] = False
 
 
+GL_PACK_ALIGNMENT, GL_RGB, GL_UNSIGNED_BYTE = 0x0D05, 0x1907, 0x1401
+
+
+def _gl_without_gil():
+    """libGL's glFinish / glReadPixels / glPixelStorei through ctypes, which lets go of the GIL
+    for the call (moderngl never does): llvmpipe's rasterising (the wait in glFinish) and the
+    read-back then leave the process's other threads (the node thread taking frames, the web
+    server) free to run. None where libGL cannot be loaded: moderngl's read_into then."""
+    import ctypes
+    import ctypes.util
+    try:
+        gl = ctypes.CDLL(ctypes.util.find_library("GL") or "libGL.so.1")
+        fns = gl.glFinish, gl.glReadPixels, gl.glPixelStorei
+    except (OSError, AttributeError):
+        return None
+    fns[1].argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_uint,
+                       ctypes.c_uint, ctypes.c_void_p]
+    fns[2].argtypes = [ctypes.c_uint, ctypes.c_int]
+    return fns
+
+
 def _shader(name: str) -> str:
     return (HERE / name).read_text()
 
@@ -157,6 +178,7 @@ class Scene:
         self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((self.width, self.height))],
                                    depth_attachment=ctx.depth_renderbuffer((self.width, self.height)))
         self.image = np.empty((self.height, self.width, 3), np.uint8)
+        self._gl = _gl_without_gil()
         self._depth_test = moderngl.DEPTH_TEST
         self._lines = moderngl.LINES
 
@@ -205,7 +227,13 @@ class Scene:
         if len(sph):
             self.sph_inst.write(sph.tobytes())
             self.sph_vao.render(instances=len(sph))
-        self.fbo.read_into(self.image, components=3)
+        if self._gl is None:
+            self.fbo.read_into(self.image, components=3)
+        else:                                    # the same bytes, without holding the GIL
+            finish, read_pixels, pixel_store = self._gl
+            pixel_store(GL_PACK_ALIGNMENT, 1)
+            finish()
+            read_pixels(0, 0, self.width, self.height, GL_RGB, GL_UNSIGNED_BYTE, self.image.ctypes.data)
         return self.image
 
     def release(self) -> None:

@@ -329,3 +329,13 @@ def test_render_thread_and_its_rasteriser_threads_run_niced():
 def test_render_sink_nice_is_checked():
     with pytest.raises(ConfigError, match="nice must be an integer"):
         PreviewSink(640, 360, nice=25)
+
+
+def test_read_back_without_the_gil_gives_moderngl_s_bytes(scene):
+    """The ctypes read-back (GIL released) and moderngl's read_into return the same image."""
+    assert scene._gl is not None, "libGL not loadable: the preview would hold the GIL while rendering"
+    cam = OrbitCamera()
+    img = scene.render(pose_from_frame(walk_frames(5)[4]), cam).copy()
+    ref = np.empty_like(img)
+    scene.fbo.read_into(ref, components=3)
+    assert img.std() > 5 and np.array_equal(img, ref)
