@@ -31,9 +31,10 @@ stamps (a node's emit to the next node's emit = that hop + the next node's proce
 the VMC sink's latency_breakdown.
 --levers adds: the preview unwatched (no reader: on demand, it renders nothing), the preview
 as it was before (1280x720, every frame it can, not niced: on_demand=false nice=0), the
-preview at 1280x720 (on demand, niced), and model `auto` (the lite landmark model for a
-second after the source read a frame late) with the preview at 640x360. Defaults of the
-preview (docs/preview.md): 960x540, on demand, nice 10.
+preview at 1280x720 (on demand, niced), the pose on one thread, both as before (the
+preview's read-back without the GIL stays), and model `auto` (the lite landmark model for a
+second after the source read a frame late) with the preview at 640x360. Defaults: the
+preview 960x540, on demand, nice 10 (docs/preview.md); the pose on 2 threads live.
 Targets (issue 14): zero drops, latency p99 <= 50 ms, CPU <= 75 % of two cores.
 """
 from __future__ import annotations
@@ -235,9 +236,10 @@ LEVERS = {
     "web unwatched": ({}, False, {}),
     "web as before": ({"on_demand": False, "nice": 0, "width": 1280, "height": 720}, True, {}),
     "web 1280x720": ({"width": 1280, "height": 720}, True, {}),
-    "auto, web 640x360": ({"width": 640, "height": 360}, True, {"model": "auto"}),
-    "pose 2 threads, web": ({}, True, {"threads": 2}),
     "pose 1 thread, web": ({}, True, {"threads": 1}),
+    "before (web, 1 thread)": ({"on_demand": False, "nice": 0, "width": 1280, "height": 720}, True,
+                               {"threads": 1}),
+    "auto, web 640x360": ({"width": 640, "height": 360}, True, {"model": "auto"}),
 }
 
 
