@@ -98,6 +98,10 @@ class Weights:
                      observable (sigma_bend 0.01-0.001 in those frames did not help: the twist
                      stayed free). Real take, JSON, cam01 + cam04, live PA-MPJPE none / K:
                      off 186.9 / 243.1, 0.01: 166.1 / 180.2, 0.001: 135.3 / 133.9 mm (0: off)
+    sigma_pose1_m -- stage 2 keeps each frame's root-relative pose (x_j - x_root) near the stage-1
+                     result of the same solve (Problem.pose1_m), Huber (0: off): a lock is then met
+                     by moving the whole body (its depth is nearly free for the 2D term) rather
+                     than by bending the legs of the locked foot
     huber         -- robust 2D/3D observation residuals beyond this many sigmas (IRLS)
     damping       -- Marquardt damping (times diag(J^T J)) of stage 1
     damping2      -- stage 2 damping: the LM analogue of the paper's one-tenth learning rate
@@ -119,6 +123,7 @@ class Weights:
     sigma_bend: float = 0.2
     sigma_trunk_2d_m: float = 0.001
     sigma_pelvis_m: float = 0.0
+    sigma_pose1_m: float = 0.0
     huber: float = 2.5
     damping: float = 1e-4
     damping2: float = 1e-3
@@ -152,6 +157,7 @@ class Problem:
     floor: np.ndarray
     plane: tuple = (np.array([0.0, -1.0, 0.0]), 1.5)
     emit_foot: np.ndarray | None = None         # (W, 4) lock weights of emitted foot points
+    pose1_m: np.ndarray | None = None           # (W, J, 3) stage 1's result (sigma_pose1_m)
     penetration: bool = False
     zv_image: bool = False
     weights: Weights = field(default_factory=Weights)
@@ -160,8 +166,9 @@ class Problem:
         """The sub-problem of frames start..W-1 (same terms, fewer frames)."""
         per_frame = ("uv_px", "conf2d", "zref_m", "obs3d_m", "mask3d", "emit_m", "emitted", "zv", "floor")
         kw = {k: getattr(self, k)[start:] for k in per_frame}
-        if self.emit_foot is not None:
-            kw["emit_foot"] = self.emit_foot[start:]
+        for k in ("emit_foot", "pose1_m"):
+            if getattr(self, k) is not None:
+                kw[k] = getattr(self, k)[start:]
         if len(kw["zv"]):
             kw["zv"] = kw["zv"].copy()
             kw["zv"][0] = 0.0                    # its previous frame is not in the sub-problem
@@ -367,7 +374,28 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
                                   np.tile(d, len(t2)), w.sigma_trunk_2d_m))
     if stage >= 2:
         out += _contact_terms(x, pb)
+        if w.sigma_pose1_m > 0 and pb.pose1_m is not None:
+            out.append(_pose1_term(x, pb))
     return out
+
+
+_POSE1_JOINTS = np.array([k for k in range(J) if k != sk.ROOT])
+
+
+def _pose1_term(x: np.ndarray, pb: Problem) -> Term:
+    """Stage 2's pull towards stage 1's root-relative pose: rows (W * (J - 1), 3),
+    ((x_k - x_root) - (x1_k - x1_root)) / sigma, Huber. Why: at lag 0 the body's depth wanders
+    from frame to frame while a locked foot stays where the lock began; without this the
+    locked leg absorbed the difference (novel heels 55 mm against stage 1's 48)."""
+    W, s = pb.W, 1.0 / pb.weights.sigma_pose1_m
+    k = np.tile(_POSE1_JOINTS, W)
+    t = np.repeat(np.arange(W), len(_POSE1_JOINTS))
+    root = np.full(len(t), sk.ROOT)
+    rel = (x[t, k] - x[t, root]) - (pb.pose1_m[t, k] - pb.pose1_m[t, root])
+    r = rel * s
+    h = _huber(r, pb.weights.huber) * s
+    return Term(r * (h / s)[:, None], [(_base(t, k), _eye(h, len(t))), (_base(t, root), _eye(-h, len(t)))],
+                key=("pose1", W))
 
 
 _ROD = np.array([sk.ROOT, sk.SPINE, sk.CHEST, sk.INDEX["Neck"]])     # MidHip-Spine-Chest-Neck

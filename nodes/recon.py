@@ -351,6 +351,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         if two:
             pb = self._problem(cam, rel3d)
             x1 = self.x if x1 is None else x1
+            if self.weights.sigma_pose1_m > 0:
+                pb.pose1_m = x1                  # stage 2 keeps stage 1's root-relative pose
             if self._contacts_active(pb, x1):
                 k2 = self.stage2_frames
                 if W <= k2 + 2:
