@@ -1,6 +1,7 @@
 """ReconNode's initialisation of a new window row: constant-velocity extrapolation slid onto
-the 2D detections, or (first frame) a T-pose / the 3D keypoints at the depth the 2D bone
-lengths suggest; and the body's 'up' (the floor's normal prior before a fit)."""
+the 2D detections, or (first frame) the 3D keypoints' shape placed on the 2D detections by a
+translation fit / a T-pose at the depth the 2D bone lengths suggest; and the body's 'up'
+(the floor's normal prior before a fit)."""
 from __future__ import annotations
 
 import numpy as np
@@ -18,6 +19,32 @@ def body_up(x: np.ndarray) -> np.ndarray:
     legs = x[sk.ROOT] - 0.5 * (x[INDEX["LAnkle"]] + x[INDEX["RAnkle"]])
     u = spine / max(np.linalg.norm(spine), 1e-9) + legs / max(np.linalg.norm(legs), 1e-9)
     return u / max(np.linalg.norm(u), 1e-9)
+
+
+def translation_from_2d(pose: np.ndarray, uv: np.ndarray, conf: np.ndarray, cam) -> np.ndarray | None:
+    """(3,) camera-frame translation that puts a pose (J, 3), shaped but not placed, onto its
+    2D detections uv (J, 2) px, conf (J,): the linear least squares of the projection
+    equations x_j + t_x = a_j (z_j + t_z) (a_j = (u_j - c_x) / f_x, likewise y), reweighted
+    once by the depth so the residuals are image errors. None if too few joints or behind
+    the camera."""
+    ok = conf > 0
+    if ok.sum() < MIN_JOINTS:
+        return None
+    fx, fy, cx, cy = cam
+    p, w = pose[ok], np.sqrt(conf[ok])
+    a, b = (uv[ok, 0] - cx) / fx, (uv[ok, 1] - cy) / fy
+    one, zero = np.ones_like(a), np.zeros_like(a)
+    A = np.concatenate([np.c_[one, zero, -a], np.c_[zero, one, -b]])      # (2N, 3)
+    y = np.concatenate([a * p[:, 2] - p[:, 0], b * p[:, 2] - p[:, 1]])
+    scale = np.ones(len(a))
+    for _ in range(2):
+        ww = np.tile(w * scale, 2)
+        t, *_ = np.linalg.lstsq(A * ww[:, None], y * ww, rcond=None)
+        z = p[:, 2] + t[2]
+        if (z < 0.3).any():
+            return None
+        scale = 1.0 / z
+    return t
 
 
 class InitMixin:
@@ -46,8 +73,17 @@ class InitMixin:
             if m3.sum() >= MIN_JOINTS and (not rel3d or cam is None or conf.sum() == 0):
                 ref = obs3[sk.ROOT] if m3[sk.ROOT] else obs3[m3].mean(0) - pose[m3].mean(0)
                 return self._project(pose[None] + ref)[0]
+            shape = self._project(pose[None])[0]
+            if m3.sum() >= MIN_JOINTS and cam is not None:
+                # The 3D shape placed on its 2D detections. The bone-length depth below was ~8 %
+                # off (a walk at 5.5 m: 45 cm), stage 1 needs ~10 frames to pull it in, and
+                # locks from the third frame held the body at that depth for seconds (the
+                # legs absorbed it: PA-MPJPE 11.3 against stage 1's 3.5 mm on exact data).
+                t = translation_from_2d(shape - shape[sk.ROOT], uv, conf, cam)
+                if t is not None:
+                    return shape - shape[sk.ROOT] + t
             depth = self._depth_from_2d(uv, conf, cam)
-            prev = self._project(pose[None])[0] + [0.0, 0.0, depth or 3.0]
+            prev = shape + [0.0, 0.0, depth or 3.0]
         ok = conf > 0
         if cam is not None and ok.sum() >= 2:
             # Slide along the image plane so the observed joints line up (depth unchanged).

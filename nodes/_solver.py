@@ -98,7 +98,7 @@ class Weights:
                      observable (sigma_bend 0.01-0.001 in those frames did not help: the twist
                      stayed free). Real take, JSON, cam01 + cam04, live PA-MPJPE none / K:
                      off 186.9 / 243.1, 0.01: 166.1 / 180.2, 0.001: 135.3 / 133.9 mm (0: off)
-    sigma_pose1_m -- stage 2 keeps each frame's root-relative pose (x_j - x_root) near the stage-1
+    sigma_pose1_m -- stage 2 keeps each frame's root-relative leg pose (x_j - x_root) near the stage-1
                      result of the same solve (Problem.pose1_m), Huber (0: off): a lock is then met
                      by moving the whole body (its depth is nearly free for the 2D term) rather
                      than by bending the legs of the locked foot
@@ -123,7 +123,7 @@ class Weights:
     sigma_bend: float = 0.2
     sigma_trunk_2d_m: float = 0.001
     sigma_pelvis_m: float = 0.0
-    sigma_pose1_m: float = 0.0
+    sigma_pose1_m: float = 0.015
     huber: float = 2.5
     damping: float = 1e-4
     damping2: float = 1e-3
@@ -379,11 +379,13 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
     return out
 
 
-_POSE1_JOINTS = np.array([k for k in range(J) if k != sk.ROOT])
+# The legs only: the upper body follows its own observations (all joints held: 2 per type, 150
+# frames, PA-MPJPE novel / test 41.24 / 40.43 mm against 40.89 / 39.56 with the legs only).
+_POSE1_JOINTS = np.array([INDEX[f"{s}{n}"] for s in "LR" for n in ("Hip", "Knee", "Ankle", "Heel", "BigToe", "SmallToe")])
 
 
 def _pose1_term(x: np.ndarray, pb: Problem) -> Term:
-    """Stage 2's pull towards stage 1's root-relative pose: rows (W * (J - 1), 3),
+    """Stage 2's pull towards stage 1's root-relative leg pose: rows (W * 12, 3),
     ((x_k - x_root) - (x1_k - x1_root)) / sigma, Huber. Why: at lag 0 the body's depth wanders
     from frame to frame while a locked foot stays where the lock began; without this the
     locked leg absorbed the difference (novel heels 55 mm against stage 1's 48)."""

@@ -259,3 +259,52 @@ def test_pelvis_option_steadies_the_hip_axis(walk):
                   for p in ({}, {"sigma_pelvis_m": 0.02}))
     free, held = (turn_deg(np.array(j, np.float64)[10:]) for j in (free, held))
     assert held.mean() < 0.75 * free.mean(), (held.mean(), free.mean())   # measured 1.6 against 5.8 deg
+
+
+def _camera_joints(node, frames) -> np.ndarray:
+    """(F, 25, 3) the emitted BODY_25 joints back in the camera frame (the eval's view)."""
+    from planted.offline.eval_recon import body25_joints
+    out = []
+    for g in [h for f in frames for h in node.process(f)] + node.flush():
+        out.append(node.floor.to_camera(body25_joints(g)))
+    return np.array(out)
+
+
+def _pa_legs_mm(cam: np.ndarray, gt: np.ndarray) -> float:
+    from planted.offline.eval_recon import _procrustes
+    legs = [sk.INDEX[f"{s}{n}"] for s in "LR" for n in ("Hip", "Knee", "Ankle", "Heel", "BigToe")]
+    return float(np.linalg.norm(_procrustes(cam, gt) - gt, axis=-1)[10:, legs].mean() * 1e3)
+
+
+def test_first_frame_starts_at_the_depth_its_2d_gives(walk):
+    """The first frame's 3D shape is placed on its 2D by a translation fit: the bone-length
+    guess was 45 cm short at 5 m, and the locks (from the third frame) held the body there,
+    so two-stage was 3x stage 1's error on exact data (11.3 against 3.5 mm)."""
+    take, kp2d, kp3d = walk
+    gt = take.kp3d_cam_m.astype(np.float64)
+    two = _camera_joints(ReconNode(), _frames(take, kp2d, kp3d))
+    one = _camera_joints(ReconNode(stage2=False), _frames(take, kp2d, kp3d))
+    root = sk.ROOT
+    assert abs(two[0, root, 2] - gt[0, root, 2]) < 0.05, two[0, root] - gt[0, root]
+    assert np.abs(two[:, root, 2] - gt[:, root, 2]).max() < 0.1       # was 0.45 for most of the clip
+    assert _pa_legs_mm(two, gt) < 1.2 * _pa_legs_mm(one, gt)            # measured 2.6 against 3.2
+
+
+def test_locked_legs_keep_stage_1_pose_while_the_depth_jitters(walk):
+    """sigma_pose1_m: stage 2 keeps the legs' root-relative pose near stage 1's, so a lock is
+    met by moving the body, not by bending the locked leg. The walk's image scale jitters
+    (3 %, AR(1) 0.5): the body's depth from the 2D wanders frame to frame, as at lag 0."""
+    take, kp2d, kp3d = walk
+    gt = take.kp3d_cam_m.astype(np.float64)
+    rng = np.random.default_rng(5)
+    eps = np.zeros(len(kp2d))
+    step = rng.normal(0, 0.03 * np.sqrt(1 - 0.25), len(kp2d))
+    for t in range(1, len(kp2d)):
+        eps[t] = 0.5 * eps[t - 1] + step[t]
+    root = kp2d[:, [sk.ROOT], :2]
+    jit = kp2d.copy()
+    jit[..., :2] = root + (kp2d[..., :2] - root) * (1 + eps)[:, None, None]
+    err = {name: _pa_legs_mm(_camera_joints(ReconNode(**p), _frames(take, jit, kp3d)), gt)
+           for name, p in (("stage1", {"stage2": False}), ("off", {"sigma_pose1_m": 0.0}), ("on", {}))}
+    # measured: stage 1 5.7, off 8.4, on 6.5 mm (the gap to stage 1 2.7 -> 0.8)
+    assert err["on"] - err["stage1"] < 0.5 * (err["off"] - err["stage1"]), err
