@@ -90,27 +90,36 @@ def main(argv=None) -> int:
 
         probs = captured[len(captured) // 4::3][:a.sample]
         ours, ls_an, ls_fd, c_ours, c_an, c_fd = [], [], [], [], [], []
+        left_out = 0
         for x0, pb, iters, proj, free in probs:
+            fun = lambda v: S.residuals(v.reshape(x0.shape), pb, 2)          # noqa: E731
+            pattern = S.jacobian(x0, pb, 2) != 0
+            t0 = time.perf_counter()
+            try:
+                r_fd = so.least_squares(fun, x0.ravel(), jac_sparsity=pattern, method="trf", tr_solver="lsmr",
+                                        max_nfev=iters + 1)
+            except IndexError:
+                # The residual set changed with x (the tie's gate, the floor's active set): a
+                # fixed sparsity pattern cannot take such a problem; left out of all three.
+                left_out += 1
+                continue
+            t_fd = time.perf_counter() - t0
             t0 = time.perf_counter()
             x, _ = S.solve(x0, pb, 2, iters, project=proj)
             ours.append(time.perf_counter() - t0)
             c_ours.append(S.cost(x, pb, 2))
-            fun = lambda v: S.residuals(v.reshape(x0.shape), pb, 2)          # noqa: E731
             jac = lambda v: S.jacobian(v.reshape(x0.shape), pb, 2)           # noqa: E731
             t0 = time.perf_counter()
             r = so.least_squares(fun, x0.ravel(), jac=jac, method="trf", tr_solver="lsmr",
                                  max_nfev=iters + 1, x_scale="jac")
             ls_an.append(time.perf_counter() - t0)
             c_an.append(S.cost(r.x.reshape(x0.shape), pb, 2))
-            pattern = jac(x0.ravel()) != 0
-            t0 = time.perf_counter()
-            r = so.least_squares(fun, x0.ravel(), jac_sparsity=pattern, method="trf", tr_solver="lsmr",
-                                 max_nfev=iters + 1)
-            ls_fd.append(time.perf_counter() - t0)
-            c_fd.append(S.cost(r.x.reshape(x0.shape), pb, 2))
-        if probs:
-            print(f"  same {len(probs)} stage-2 window problems ({probs[0][1].W} frames, all free here), "
-                  f"{probs[0][2]} step(s) each:")
+            ls_fd.append(t_fd)
+            c_fd.append(S.cost(r_fd.x.reshape(x0.shape), pb, 2))
+        if ours:
+            print(f"  same {len(ours)} stage-2 window problems ({probs[0][1].W} frames, all free here), "
+                  f"{probs[0][2]} step(s) each" + (f" ({left_out} left out: residual set changes with x)"
+                                                   if left_out else "") + ":")
             for name, t, c in (("banded GN (nodes/_solver)", ours, c_ours),
                                ("least_squares trf, analytic sparse J", ls_an, c_an),
                                ("least_squares trf, jac_sparsity + FD", ls_fd, c_fd)):
