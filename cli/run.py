@@ -74,7 +74,7 @@ def add_camera_options(p) -> None:
                         "docs/formats.md): its intrinsics go to the reconstruction (and the pose model)")
     p.add_argument("--camera-floor", type=_number(-1e3, 1e3), nargs="?", const=0.0, metavar="Z_M",
                    help="with --camera extrinsics: the floor is the plane up = Z_M of the calibration's world "
-                        "(default 0): camera height and pitch go to the reconstruction as given")
+                        "(default 0): camera height, pitch and roll go to the reconstruction as given")
 
 
 def camera_params(spec: str, floor_z_m: float | None, source_cls: str) -> dict:
@@ -91,10 +91,12 @@ def camera_params(spec: str, floor_z_m: float | None, source_cls: str) -> dict:
         if not cal.has_extrinsics:
             raise ConfigError(f"--camera-floor: {spec} has no extrinsics (rotation, translation)")
         recon["camera_height_m"], recon["camera_pitch_deg"] = cal.floor_pose(floor_z_m)
+        recon["camera_roll_deg"] = cal.roll_deg_from_extrinsics()
     elif cal.height_m is not None:
         recon["camera_height_m"] = cal.height_m
-        if cal.pitch_deg is not None:
-            recon["camera_pitch_deg"] = cal.pitch_deg
+        for key, v in (("camera_pitch_deg", cal.pitch_deg), ("camera_roll_deg", cal.roll_deg)):
+            if v is not None:
+                recon[key] = v
     out = {"recon": recon}
     if source_cls.endswith((":VideoSource", ":WebcamSource")):
         out["source"] = {"calib": spec}

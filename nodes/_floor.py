@@ -8,7 +8,7 @@ below the camera (then slid along the floor as the tilt is refined, see `step`).
 p_world = R_wc (p_cam - o).
 
 Sources (reported in messages as meta["floor"]["source"]):
-  options   camera_height_m and camera_pitch_deg given: held as given (roll 0)
+  options   camera_height_m and camera_pitch_deg (and camera_roll_deg, else 0) given: held as given
   depth     a robust plane fit to observed 3D foot points in contact (OAK-D depth: keypoints3d
             in the camera frame, the same code path as any 3D keypoints)
   contacts  the same fit to the reconstructed foot points in contact (2D / BlazePose input)
@@ -31,10 +31,13 @@ from __future__ import annotations
 import numpy as np
 
 
-def plane_from_pitch(height_m: float, pitch_deg: float) -> tuple[np.ndarray, float]:
-    """Camera `height_m` above the floor, looking down by `pitch_deg` (roll 0)."""
-    th = np.radians(pitch_deg)
-    return np.array([0.0, -np.cos(th), -np.sin(th)]), float(height_m)
+def plane_from_pitch(height_m: float, pitch_deg: float, roll_deg: float = 0.0) -> tuple[np.ndarray, float]:
+    """Camera `height_m` above the floor, looking down by `pitch_deg`, turned about its optical
+    axis by `roll_deg` (the angle `FloorEstimate.info` reports: the floor's up seen in the image
+    turns from straight up towards +x). A roll left out puts the floor wrong by tan(roll) x
+    the sideways distance: the real take's cam04 is rolled 26 degrees (docs/eval-real.md)."""
+    th, ro = np.radians(pitch_deg), np.radians(roll_deg)
+    return np.array([np.sin(ro) * np.cos(th), -np.cos(ro) * np.cos(th), -np.sin(th)]), float(height_m)
 
 
 # tan(forward lean) per m/s of horizontal speed, fitted on the training mocap (offline/mocap
@@ -134,12 +137,13 @@ class FloorEstimate:
                  rate: float = 0.2, hold_s: float = 20.0, min_points: int = 20, tilt_refits: int = 3,
                  max_turn_rad: float = 1e-3, max_lift_m: float = 0.0015, young_s: float = 2.0,
                  young_turn_rad: float = 0.03, young_lift_m: float = 0.03, young_refit_frames: int = 10,
-                 min_spread_m: float = 0.15):
+                 min_spread_m: float = 0.15, camera_roll_deg: float | None = None):
         self.min_spread_m = min_spread_m
         self.given = camera_height_m is not None
         pitch = 0.0 if camera_pitch_deg is None else float(camera_pitch_deg)
-        self.prior_n, _ = plane_from_pitch(1.0, pitch)
-        self.default = plane_from_pitch(default_height_m if camera_height_m is None else camera_height_m, pitch)
+        roll = 0.0 if camera_roll_deg is None else float(camera_roll_deg)
+        self.prior_n, _ = plane_from_pitch(1.0, pitch, roll)
+        self.default = plane_from_pitch(default_height_m if camera_height_m is None else camera_height_m, pitch, roll)
         self.buffer, self.refit_frames, self.rate = buffer, refit_frames, rate
         self.hold_ns, self.min_points, self.tilt_refits = int(hold_s * 1e9), min_points, tilt_refits
         self.max_turn_rad, self.max_lift_m = max_turn_rad, max_lift_m
@@ -215,6 +219,13 @@ class FloorEstimate:
         if keep is not None:
             R = self.rotation()
             self.ab = np.array([R[0] @ pivot_cam, R[2] @ pivot_cam]) - keep[[0, 2]]
+
+    def keep_in_place(self, before_cam: np.ndarray, after_cam: np.ndarray) -> None:
+        """The world origin slides along the floor so that a point moved in the camera frame
+        from before_cam (3,) to after_cam keeps its world x, z (ReconNode's body sized by a
+        given floor: the planted foot stays where it was shown)."""
+        R = self.rotation()
+        self.ab = self.ab + np.array([R[0] @ (after_cam - before_cam), R[2] @ (after_cam - before_cam)])
 
     def update_prior(self, up_cam: np.ndarray, rate: float = 0.02) -> None:
         """Track the body's mean up direction (the normal prior while the floor is unknown)."""

@@ -52,6 +52,8 @@ class _ReconCore:
                                    "on the floor (the pose and the foot speeds along it are unchanged)")
     camera_height_m: float | None = option(None, "the floor given: camera height above it (else fitted)", "m")
     camera_pitch_deg: float | None = option(None, "the floor given: camera pitch (else fitted)", "deg")
+    camera_roll_deg: float | None = option(None, "the floor given: camera roll about its optical axis (else 0 "
+                                                 "with a given floor)", "deg")
     shape_s: float = option(2.0, "bone lengths estimated over the first shape_s of 3D keypoints", "s")
     refine_s: float = option(10.0, "bone lengths refined slowly until refine_s, then held", "s")
     body_scale: float = option(1.0, "default bone lengths times this, until 3D keypoints give lengths")

@@ -31,15 +31,23 @@ def observed_distances(pos_m: np.ndarray) -> np.ndarray:
 
 class Lengths:
     """Per-person bone lengths (J,) from the 3D keypoints' BODY_25 distances, then slow
-    refinement."""
+    refinement. `value` is what was measured times `gain`: the body's size found from a given
+    floor (ReconNode._scale_from_floor; 1 without one): the 3D keypoints give the body's
+    proportions, the floor its size (BlazePose's bodies are ~8 % small on the real take)."""
 
     def __init__(self, shape_s: float, refine_s: float, scale: float = 1.0):
         self.shape_ns, self.refine_ns = int(shape_s * 1e9), int(refine_s * 1e9)
         self.default = sk.DEFAULT_LENGTHS_M * scale
+        self.gain = 1.0
         self.reset()
 
+    @property
+    def value(self) -> np.ndarray:
+        """(J,) bone lengths, m."""
+        return self.measured * self.gain
+
     def reset(self):
-        self.value = self.default.copy()
+        self.measured = self.default.copy()
         self.samples: list[np.ndarray] = []
         self.updates = 0
         self.t0 = None
@@ -93,10 +101,10 @@ class Lengths:
         age = t_ns - self.t0
         if self.state in ("default", "estimating"):
             self.state = "estimating"
-            self.value = self._robust(np.array(self.samples))
+            self.measured = self._robust(np.array(self.samples))
             if age > self.shape_ns and len(self.samples) >= 10:
                 self.state = "refining"
         elif self.state == "refining" and self.updates % 5 == 0:          # every 5th frame: 10 %
-            self.value = self.value + 0.1 * (self._robust(np.array(self.samples)) - self.value)
+            self.measured = self.measured + 0.1 * (self._robust(np.array(self.samples)) - self.measured)
             if age > self.refine_ns:
                 self.state = "held"

@@ -42,7 +42,7 @@ import numpy as np
 
 from planted.kinematics import skeleton as sk
 from planted.nodes import _solver as S
-from planted.nodes._floor import FloorEstimate, FootLift, floor_depth_ratios, upright
+from planted.nodes._floor import FOOT_HEIGHT_M, FloorEstimate, FootLift, upright
 from planted.nodes._recon_init import InitMixin, body_up
 from planted.nodes._recon_input import InputMixin
 from planted.nodes._recon_locks import LockMixin
@@ -59,6 +59,11 @@ _FEET_LR = np.array([[INDEX[s + n] for n in ("Heel", "BigToe", "SmallToe")] for 
 # defaults (causal contact model, lag 0). replay: the centred contact model (3 frames of
 # look-ahead) and a reconstruction that emits frame t - 12 from a 24-frame window (0.4 s
 # at 30 fps; docs/recon.md measures lags 6, 12, 20).
+# A given floor sizes the body (ReconNode._size_from_floor): the median of the last
+# SIZE_SAMPLES implied sizes, first from SIZE_MIN of them at once, then by at most SIZE_STEP a frame.
+SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 8, 0.0005
+GIVEN_FOOT_M = FOOT_HEIGHT_M
+GIVEN_LIFT = {"rate": 0.1, "max_step_m": 0.01}
 QUALITY = {"live": {}, "replay": {"contacts": {"variant": "centred"}, "recon": {"lag": 12, "window": 24}}}
 
 
@@ -104,7 +109,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
     kp3d              -- auto | camera (absolute: depth) | relative (shape only + coarse root) | off
     foot_lift         -- the emitted body moves along the floor normal so that its feet in
                          contact rest on the floor (nodes/_floor.FootLift; meta floor.lift_m)
-    camera_height_m, camera_pitch_deg -- the floor given as options (else fitted)
+    camera_height_m, camera_pitch_deg, camera_roll_deg -- the floor given as options (else
+                         fitted; roll 0 when not given)
     shape_s, refine_s -- bone lengths: estimated over shape_s, refined until refine_s, then held
     body_scale        -- default bone lengths times this (used until 3D keypoints give lengths)
     contact_threshold -- probability threshold when only `contacts` (no `contact_state`) arrives
@@ -131,7 +137,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
                  foot_lift: bool = True, lock_onset: bool = False, onset_radius_m: float = 0.05,
-                 **params):
+                 camera_roll_deg: float | None = None, **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
         super().__init__(**params)
@@ -162,13 +168,15 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.kp3d_mode, self.contact_threshold = kp3d, float(contact_threshold)
         self.reset_gap_ns = int(reset_gap_s * 1e9)
         self.weights = S.Weights(w_zv=float(w_zv), **wparams)
-        self.floor = FloorEstimate(camera_height_m, camera_pitch_deg)
-        self.lift = FootLift() if foot_lift else None
+        self.floor = FloorEstimate(camera_height_m, camera_pitch_deg, camera_roll_deg=camera_roll_deg)
+        self.lift = None if not foot_lift else FootLift(**(GIVEN_LIFT if camera_height_m is not None else {}))
         self.lock_onset, self.onset_radius_m = bool(lock_onset), float(onset_radius_m)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
         self.last_track = -1
-        self.depth_ratios: list[float] = []      # a given floor's depth over the 3D keypoints'; kept across resets
+        self.given_foot_m = GIVEN_FOOT_M if camera_height_m is not None else 0.0
+        self.size_samples: list[float] = []      # body sizes a given floor implies (_size_from_floor)
+        self.sized = False
         if (image_width is None) != (image_height is None):
             raise ValueError("give both image_width and image_height, or neither")
         # The assumed camera (no intrinsics in the frames): chosen once per stream.
@@ -197,7 +205,10 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         zv[1:] = np.minimum(lock[1:], lock[:-1])
         if self.lock_onset and cam is not None and W > 1:
             zv[1:] = np.where(self._late_onset(lock, cam), lock[1:], zv[1:])
-        trusted = self.floor.source in ("options", "depth") or self.floor_terms == "on"
+        # A given floor sizes the body instead (_size_from_floor): its floor terms cost
+        # PA-MPJPE and skate on the real take (video K+floor live 81.7 / 2.4 without them,
+        # 82.0 / 2.5 with).
+        trusted = self.floor.source == "depth" or self.floor_terms == "on"
         use_floor = (self.floor.known and self.foot_lock != "never" and self.floor_terms != "off"
                      and (trusted or self.foot_lock == "ground"))
         self.use_floor = use_floor
@@ -256,12 +267,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             out += self.flush()
             self.reset()
             self.lengths = _Lengths(*self._lengths_args)
+            self.size_samples, self.sized = [], False
         self.last_track = track if track >= 0 else self.last_track
         self.last_t = frame.t_ns
         uv, conf, obs3, m3, contact, evidence, person, has_contacts = self._observe(frame)
         cam, intr = self._camera(frame)
-        if self.floor.source == "options" and m3.any():
-            obs3 = self._depth_from_floor(uv, conf, obs3, m3, evidence, cam)
+        obs3_measured = obs3                     # the lengths are measured at the 3D keypoints' own size
+        if self._sized_by_floor(frame, m3):      # their shape at the floor's size: the same image
+            obs3 = np.where(m3[:, None], obs3 * self.lengths.gain, obs3)
         cam_used = cam if (frame.camera is not None or (conf > 0).any()) else None
         rel3d = self._rel3d(frame)
         if not person and self.x is None:
@@ -271,7 +284,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             self.counters["no_person"] += 1
             return out + [g]
         if person:
-            self.lengths.update(obs3 if m3.any() else None, m3, frame.t_ns)
+            self.lengths.update(obs3_measured if m3.any() else None, m3, frame.t_ns)
         x_new = self._init_row(uv, conf, obs3, m3, cam_used, rel3d) if person else self.x[-1].copy()
         row = _Row(frame, uv, conf, obs3, m3, contact if person else np.zeros(4),
                    evidence if person else np.zeros(4), np.zeros(4), person)
@@ -296,28 +309,57 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             self.counters["solver_fallback"] += 1
             x = np.concatenate([self.x[:-1], self.x[-2:-1] if len(self.x) > 1 else self.x[-1:]])
         self.x = x
+        if person and self._sized_by_floor(frame, m3):
+            self._size_from_floor(row)
         self.counters["frames"] += 1
         e = len(self.rows) - 1 - self.lag
         if e >= 0 and not self.rows[e].emitted:
             out.append(self._emit(e, stage, intr if cam_used is not None else "none", has_contacts))
         return out
 
-    def _depth_from_floor(self, uv, conf, obs3, m3, evidence, cam) -> np.ndarray:
-        """A given floor fixes the depth of the 3D keypoints (BlazePose: a translation fit, ~8 %
-        off): foot points in contact lie on it, so their ray meets it at their true depth. The
-        median ratio over the last 300 such points moves the whole observation along the
-        root's ray (its shape and its image stay). Without this the floor terms bent the legs
-        to reach a floor the body was not standing on (PA-MPJPE worse with the true floor)."""
-        fp = FOOT_POINT_INDEX
-        use = (evidence >= 0.5) & (conf[fp] > 0) & m3[fp]
-        if use.any():
-            r = floor_depth_ratios(self.floor.plane, uv[fp[use]], obs3[fp[use]], cam)
-            self.depth_ratios.extend(r[np.isfinite(r) & (r > 0.5) & (r < 2.0)])
-            del self.depth_ratios[:-300]
-        if len(self.depth_ratios) < 8 or not m3[sk.ROOT]:
-            return obs3
-        k = float(np.median(self.depth_ratios))
-        return np.where(m3[:, None], obs3 + (k - 1.0) * obs3[sk.ROOT], obs3)
+    def _sized_by_floor(self, f: Frame, m3: np.ndarray) -> bool:
+        """A given floor sizes the body, unless the 3D keypoints are metric (OAK-D depth)."""
+        return self.floor.source == "options" and (not m3.any() or self._rel3d(f))
+
+    def _size_from_floor(self, row: _Row) -> None:
+        """A given floor fixes the body's size. From one camera the body is known only up to
+        a scale about the camera centre (its bone lengths set its depth: BlazePose's bodies
+        are ~8 % small on the real take, the default lengths a guess), and a body too small
+        stands too near, its planted feet above the floor. Scaling the window about the
+        camera centre by q (positions, the 3D keypoints, the bone lengths, what was emitted)
+        keeps every 2D projection and the pose: the solve is the same problem at another
+        size. A foot point p in contact is on the floor (n . p + d = 0) at q = -d / (n . p);
+        q times the current size, over the last SIZE_SAMPLES such points, is the body's size.
+        The first estimate is taken at once, later ones approached by at most SIZE_STEP a
+        frame (a change slides a planted foot along its ray by SIZE_STEP x its distance).
+        Before: the 3D keypoints were moved along the root's ray at their own size, the body
+        lifted vertically onto the floor (off its 2D: 37 -> 64 px on the real take), and the
+        floor terms bent the legs of a body standing at the wrong depth (docs/eval-real.md)."""
+        lock = row.contact >= 0.5
+        n, d = self.floor.plane
+        if lock.any() and d > 0:
+            h = self.x[-1, FOOT_POINT_INDEX[lock]] @ n                 # (P,) < 0: below the camera
+            ok = h < -0.05
+            self.size_samples.extend(self.lengths.gain * np.clip((self.given_foot_m - d) / h[ok], 0.5, 2.0))
+            del self.size_samples[:-SIZE_SAMPLES]
+        if len(self.size_samples) < SIZE_MIN:
+            return
+        target = float(np.median(self.size_samples))
+        g = self.lengths.gain
+        new = target if not self.sized else g + float(np.clip(target - g, -SIZE_STEP, SIZE_STEP))
+        self.sized = True
+        q = new / g
+        if q == 1.0:
+            return
+        self.lengths.gain = new
+        planted = row.lock >= 1.0            # the pivot: a planted foot keeps its world x, z
+        pivot = self.x[-1, FOOT_POINT_INDEX[planted]].mean(0) if planted.any() else self.x[-1, sk.ROOT]
+        self.floor.keep_in_place(pivot, q * pivot)
+        self.x = self.x * q
+        for r in self.rows:
+            r.obs3d = r.obs3d * q
+            if r.emit_cam is not None:
+                r.emit_cam = r.emit_cam * q
 
     def _root_velocity(self, frames: int = 8) -> np.ndarray | None:
         """(3,) m/s: the window's root over its last `frames` rows (camera frame), or None."""
@@ -371,7 +413,10 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         # pose of the skeleton: the rotations of its IK reproduce it by FK (fk_err_mm).
         joints = self.floor.to_world(self.x[e])
         if self.lift is not None and self.floor.known and self.foot_lock != "never":
-            joints[:, 1] -= self.lift.update(joints[FOOT_POINT_INDEX[row.contact >= 0.5], 1])
+            # on a given floor a foot point in contact lies FOOT_HEIGHT_M above it (a fitted
+            # floor passes through the foot points themselves)
+            feet_h = joints[FOOT_POINT_INDEX[row.contact >= 0.5], 1] - self.given_foot_m
+            joints[:, 1] -= self.lift.update(feet_h)
         lrot, root = sk.ik(joints, self.lengths.value)
         row.emitted, row.emit_cam = True, self.x[e].copy()
         fk_err = float(np.abs(sk.bone_lengths(joints)[sk.BONES] - self.lengths.value[sk.BONES]).max())

@@ -111,6 +111,7 @@ def evaluate(cams=(0, 1, 2, 3), sources=("json", "video"), frames: int | None = 
         w, h = video_size(c)
         view = view0.for_image(w, h)
         true_h, true_pitch = view.floor_pose(ref.support_m)
+        true_roll = view.roll_deg_from_extrinsics()
         for source in sources:
             ref = refs[c]
             if source == "json":
@@ -127,7 +128,7 @@ def evaluate(cams=(0, 1, 2, 3), sources=("json", "video"), frames: int | None = 
                 # option: the intrinsics, and the distortion taken out of the 2D keypoints).
                 given = {} if intr == "none" else {"calibration": f"{TAKE_DIR / 'Calib.qca.txt'}:{view.name}"}
                 if intr == "K+floor":
-                    given.update(camera_height_m=true_h, camera_pitch_deg=true_pitch)
+                    given.update(camera_height_m=true_h, camera_pitch_deg=true_pitch, camera_roll_deg=true_roll)
                 runs = res["runs"].setdefault(key, {m: [] for m in METHOD_ORDER})
                 scored = None
                 if source == "json":

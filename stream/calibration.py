@@ -4,7 +4,7 @@ Formats (docs/formats.md, "Camera calibration files"), chosen by content, not on
   OpenCV YAML / XML  cv2.FileStorage: camera_matrix, image_width, image_height
                      [, distortion_coefficients] [, rotation (3x3 or rvec), translation_m]
   TOML, ours         [camera] width, height, fx, fy, cx, cy [, dist, rvec, translation_m,
-                     camera_height_m, camera_pitch_deg]
+                     camera_height_m, camera_pitch_deg, camera_roll_deg]
   TOML, Pose2Sim     [cam_NN] name, size, matrix, distortions, rotation (rvec), translation (m)
   Qualisys .qca      XML (also the .qca.txt Pose2Sim ships): intrinsics in 1/64 px, principal
                      point shifted by fov_video left/top, camera centre x y z in mm, r11..r33
@@ -44,6 +44,7 @@ class Calibration:
     up: np.ndarray = field(default_factory=lambda: np.array(UP_AXES["z"]))   # world up (unit)
     height_m: float | None = None           # the floor given directly (our TOML keys)
     pitch_deg: float | None = None
+    roll_deg: float | None = None
 
     @property
     def has_extrinsics(self) -> bool:
@@ -61,6 +62,14 @@ class Calibration:
         n_cam = self.R @ self.up                   # world up in camera coordinates
         pitch = float(np.degrees(np.arcsin(np.clip(-n_cam[2], -1, 1))))
         return float(self.up @ self.centre_m - floor_level_m), pitch
+
+    def roll_deg_from_extrinsics(self) -> float:
+        """The camera's roll about its optical axis against the world up, in degrees, as
+        ReconNode's camera_roll_deg means it (nodes/_floor.plane_from_pitch): the up seen in
+        the image turned from straight up towards +x. Hand-held and tripod cameras are rarely
+        level: the pose2sim take's cameras are rolled 13, -3, -3 and -26 degrees."""
+        n_cam = self.R @ self.up
+        return float(np.degrees(np.arctan2(n_cam[0], -n_cam[1])))
 
     def for_image(self, width: int, height: int) -> "Calibration":
         """The calibration for an image of width x height: scaled when only the resolution
@@ -114,7 +123,8 @@ def _rotation(r) -> np.ndarray:
     raise ValueError(f"rotation must be a 3x3 matrix or a Rodrigues vector, got {r.size} values")
 
 
-def _make(name, width, height, K, dist=None, R=None, t=None, up="z", height_m=None, pitch_deg=None) -> Calibration:
+def _make(name, width, height, K, dist=None, R=None, t=None, up="z", height_m=None, pitch_deg=None,
+          roll_deg=None) -> Calibration:
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.isfinite(K).all():
         raise ValueError("need a 3x3 camera matrix with positive fx, fy")
@@ -130,7 +140,8 @@ def _make(name, width, height, K, dist=None, R=None, t=None, up="z", height_m=No
     if Rm is not None and not np.allclose(Rm @ Rm.T, np.eye(3), atol=1e-3):
         raise ValueError("the rotation is not orthonormal")
     return Calibration(str(name), cam, _dist5(dist), Rm, tm, np.array(UP_AXES[up], np.float64),
-                       None if height_m is None else float(height_m), None if pitch_deg is None else float(pitch_deg))
+                       None if height_m is None else float(height_m), None if pitch_deg is None else float(pitch_deg),
+                       None if roll_deg is None else float(roll_deg))
 
 
 def _read_qca(text: str) -> list[Calibration]:
@@ -167,7 +178,7 @@ def _read_toml(text: str) -> list[Calibration]:
         K = c["K"] if "K" in c else [[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1]]
         return [_make(c.get("name", "camera"), c["width"], c["height"], K, c.get("dist"), c.get("rotation"),
                       c.get("translation_m"), c.get("world_up", "z"), c.get("camera_height_m"),
-                      c.get("camera_pitch_deg"))]
+                      c.get("camera_pitch_deg"), c.get("camera_roll_deg"))]
     out = []
     for key, c in doc.items():                                       # Pose2Sim's Calib.toml
         if not isinstance(c, dict) or "matrix" not in c:
