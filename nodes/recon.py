@@ -61,7 +61,7 @@ _FEET_LR = np.array([[INDEX[s + n] for n in ("Heel", "BigToe", "SmallToe")] for 
 # at 30 fps; docs/recon.md measures lags 6, 12, 20).
 # A given floor sizes the body (ReconNode._size_from_floor): the median of the last
 # SIZE_SAMPLES implied sizes, first from SIZE_MIN of them at once, then by at most SIZE_STEP a frame.
-SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 8, 0.0005
+SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 8, 0.002
 GIVEN_FOOT_M = FOOT_HEIGHT_M
 GIVEN_LIFT = {"rate": 0.1, "max_step_m": 0.01}
 QUALITY = {"live": {}, "replay": {"contacts": {"variant": "centred"}, "recon": {"lag": 12, "window": 24}}}

@@ -39,10 +39,11 @@ rotation = {RVEC.tolist()}
 translation_m = {T_M.tolist()}
 camera_height_m = 1.5
 camera_pitch_deg = 12.0
+camera_roll_deg = -3.0
 """)
     cal = C.load(p)
     _check(cal)
-    assert (cal.height_m, cal.pitch_deg) == (1.5, 12.0)
+    assert (cal.height_m, cal.pitch_deg, cal.roll_deg) == (1.5, 12.0, -3.0)
 
 
 def test_pose2sim_toml_picks_a_camera_by_name_or_index(tmp_path):
@@ -137,6 +138,26 @@ def test_the_take_calibration_reads_and_reprojects():
     assert 1.8 < h < 2.0 and 15 < pitch < 30              # mounted high, looking down at the deck
 
 
+def test_a_rolled_camera_gives_its_floor_exactly():
+    """The take's cameras are rolled (cam04 by 26 degrees): height, pitch and roll as ReconNode
+    options give the floor plane the extrinsics give (roll 0 put cam04's floor off by
+    tan(26 deg) x the sideways distance), and the floor estimate reports that roll."""
+    from planted.nodes._floor import FloorEstimate, plane_from_pitch
+    from planted.offline.real_take import TAKE_DIR
+    from tests.conftest import need
+    cams = C.read_all(need(TAKE_DIR / "Calib.qca.txt"))
+    rolls = [c.roll_deg_from_extrinsics() for c in cams]
+    assert abs(rolls[3]) > 20 and abs(rolls[0]) > 10, rolls
+    for c, roll in zip(cams, rolls):
+        h, pitch = c.floor_pose(0.08)
+        n, d = plane_from_pitch(h, pitch, roll)
+        assert np.allclose(n, c.R @ c.up, atol=1e-9) and d == pytest.approx(h)
+        p_floor = c.centre_m - h * c.up + np.array([0.7, -0.4, 0.0])     # a point on the floor, off the axis
+        assert (c.R @ p_floor + c.t_m) @ n + d == pytest.approx(0.0, abs=1e-9)
+        info = FloorEstimate(h, pitch, camera_roll_deg=roll).info()
+        assert info["roll_deg"] == pytest.approx(roll, abs=0.01) and info["pitch_deg"] == pytest.approx(pitch, abs=0.01)
+
+
 def _run_args(*argv):
     from planted.cli import run as R_
     p = argparse.ArgumentParser()
@@ -158,6 +179,7 @@ def test_camera_flag_reaches_recon_and_the_pose_source(tmp_path):
     h, pitch = C.load(p).floor_pose(0.08)
     assert g.nodes["recon"].params["camera_height_m"] == pytest.approx(h)
     assert g.nodes["recon"].params["camera_pitch_deg"] == pytest.approx(pitch)
+    assert g.nodes["recon"].params["camera_roll_deg"] == pytest.approx(C.load(p).roll_deg_from_extrinsics())
     with pytest.raises(ConfigError, match="needs --camera"):
         _run_args("--source", f"openpose:{d}", "--sink", "jsonl:x.jsonl", "--camera-floor")
 

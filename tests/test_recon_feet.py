@@ -22,11 +22,15 @@ def _take(content: str, frames: int = 120):
 
 
 def _score(obs, out):
+    from planted.offline import synth
+    from planted.offline.real_metrics import segment_scale
     world, cam = out[0], out[1]
     m = E.take_metrics(obs, world, cam)
     mean = lambda x: float(np.mean(x)) if len(x) else None     # noqa: E731
+    px = np.linalg.norm(synth.project(cam, obs.take.cam)[0] - synth.project(obs.gt_cam, obs.take.cam)[0], axis=-1)
     return {"skate": m["skate"][0] / m["skate"][1], "pa": m["pa_mpjpe"][0] / m["pa_mpjpe"][1],
-            "foot_h": float(np.median(m["_dh"])), "cam_h": mean(m["_cam_h"]), "pitch": mean(m["_cam_pitch"])}
+            "foot_h": float(np.median(m["_dh"])), "cam_h": mean(m["_cam_h"]), "pitch": mean(m["_cam_pitch"]),
+            "scale": segment_scale(cam, obs.gt_cam), "px": float(np.nanmean(px))}
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +40,14 @@ def run_scores():
     obs, clean = _take("run", 90)
     h, pitch = E.true_camera(obs.take.cam)
     go = lambda **kw: _score(obs, E.run_recon(obs, clean[0], clean[1], obs.contacts, **kw))   # noqa: E731
+    # BlazePose's bodies are ~8 % small on the real take: the same 3D keypoints 10 % small about the root
+    k3 = clean[1]
+    root = k3[:, 8:9]
+    small = np.where(np.any(k3 != 0, -1, keepdims=True), root + 0.9 * (k3 - root), 0).astype(k3.dtype)
+    go_small = lambda **kw: _score(obs, E.run_recon(obs, clean[0], small, obs.contacts, **kw))   # noqa: E731
     return {"estimated": go(), "given": go(camera_height_m=h, camera_pitch_deg=pitch), "no-intrinsics": go(intrinsics=False),
-            "no-lift": go(foot_lift=False)}
+            "no-lift": go(foot_lift=False), "small": go_small(),
+            "small, given": go_small(camera_height_m=h, camera_pitch_deg=pitch)}
 
 
 def test_upright_removes_a_runners_lean():
@@ -91,6 +101,26 @@ def test_a_given_floor_helps(run_scores):
     assert given["cam_h"] < 1e-6 and given["pitch"] < 1e-4
     assert given["foot_h"] < 0.03 and given["foot_h"] < est["foot_h"], (est, given)
     assert given["skate"] <= est["skate"] + 0.0005, (est, given)
+
+
+def test_a_given_floor_keeps_the_2d_and_the_pose(run_scores):
+    """The given floor moves nothing off its 2D (the body is scaled about the camera centre,
+    not lifted): the output's reprojection against the true 2D is no worse than with the
+    floor estimated, and the pose (PA-MPJPE) is the same within 0.5 mm."""
+    est, given = run_scores["estimated"], run_scores["given"]
+    assert given["px"] <= est["px"] + 0.1, (est, given)
+    assert abs(given["pa"] - est["pa"]) < 0.0005, (est, given)
+
+
+def test_a_given_floor_sizes_a_small_body(run_scores):
+    """3D keypoints 10 % small (as BlazePose's on the real take): the body stands too near the
+    camera, its feet above the true floor. With the floor given, the feet in contact on it set
+    the body's size (ReconNode._size_from_floor): the scale comes within 4 % of the truth's
+    (0.93 without the floor), feet lower, 2D and skate no worse, the pose the same."""
+    est, given = run_scores["small"], run_scores["small, given"]
+    assert est["scale"] < 0.95 and abs(given["scale"] - 1.0) < 0.04, (est, given)
+    assert given["foot_h"] < est["foot_h"] and given["px"] <= est["px"] + 0.1, (est, given)
+    assert given["skate"] <= est["skate"] + 0.0003 and abs(given["pa"] - est["pa"]) < 0.0005, (est, given)
 
 
 def test_intrinsics_help(run_scores):
@@ -158,3 +188,4 @@ def test_lock_onset_plants_a_dash():
     off = _score(obs, E.run_recon(obs, clean[0], clean[1], states))
     on = _score(obs, E.run_recon(obs, clean[0], clean[1], states, lock_onset=True))
     assert on["skate"] < 0.85 * off["skate"], (off, on)
+
