@@ -7,13 +7,21 @@ import numpy as np
 
 from planted.kinematics import skeleton as sk
 from planted.nodes._recon_init import MIN_JOINTS
-from planted.stream.layout import FOOT_POINT_INDEX, K25, to_body25
+from planted.stream.layout import FOOT_POINT_INDEX, INDEX, K25, to_body25
 from planted.stream.messages import Camera, Frame
 
 # Image sizes tried, smallest first, when a frame carries no intrinsics and no image_width /
 # image_height option: the smallest holding the first frame's keypoints, then fixed for the
 # whole stream (a switch mid-stream changes the focal length: the reconstruction would jump).
 _IMAGE_SIZES = ((640, 480), (1280, 720), (1920, 1080), (720, 1280), (1080, 1920), (2560, 1440), (3840, 2160))
+# Limbs whose 3D keypoints are kept or dropped together (_gate_3d), BODY_25 rows.
+_LIMBS_3D = tuple(np.array([INDEX[side + j] for j in joints]) for side in "LR" for joints in (
+    ("Hip", "Knee", "Ankle", "BigToe", "SmallToe", "Heel"), ("Shoulder", "Elbow", "Wrist")))
+# ReconNode's limb_3d_gate (_gate_3d) compares a limb's 3D projection with its 2D, as a share
+# of the body's 2D height (median over its joints). Real take, BlazePose placed with the
+# calibration: 2 % typically, 4 % at the 99th percentile; a leg read mirrored in 3D but not
+# in 2D (cam02, frames 45-75): 33 %.
+_LIMB_PAIRS = ((_LIMBS_3D[0], _LIMBS_3D[2]), (_LIMBS_3D[1], _LIMBS_3D[3]))     # (left, right) legs, arms
 
 
 class InputMixin:
@@ -78,6 +86,47 @@ class InputMixin:
         uv, conf, obs3, m3 = (np.concatenate([a, np.zeros((sk.J - K25,) + a.shape[1:], a.dtype)])
                               for a in (uv, conf, obs3, m3))
         return uv, conf, obs3, m3, contact, evidence, person, cs is not None or cp is not None
+
+    def _gate_3d(self, uv, conf, obs3, m3, cam) -> tuple[np.ndarray, np.ndarray]:
+        """(obs3, m3) with a limb pair's 3D swapped back where it was read mirrored against
+        the 2D (left on the right's 2D and back), then without the limbs whose 3D still
+        disagrees with their 2D. The detector
+        can read a limb mirrored in 3D and not in 2D (the clean-up judges each on its own):
+        BlazePose on the real take's cam02 kept the legs' 3D mirrored for 30 frames while
+        the 2D was right, and the window, held to that 3D, needed 10 frames to come back
+        (frames of 140 mm PA-MPJPE against the input's 90). uv (J, 2) px, conf (J,),
+        obs3 (J, 3) camera frame, m3 (J,) bool, cam (fx, fy, cx, cy)."""
+        seen = (conf > 0) & m3
+        share = self.limb_3d_gate
+        if cam is None or seen.sum() < 4 or share <= 0:
+            return obs3, m3
+        fx, fy, cx, cy = cam
+        z = np.maximum(obs3[:, 2], 0.05)
+        proj = np.c_[fx * obs3[:, 0] / z + cx, fy * obs3[:, 1] / z + cy]          # (J, 2) px
+        height_px = np.ptp(uv[conf > 0, 1])
+        obs3, out = obs3.copy(), m3.copy()
+        for left, right in _LIMB_PAIRS:
+            ok = seen[left] & seen[right]
+            if ok.sum() < 2:
+                continue
+            l, r = left[ok], right[ok]
+            kept = np.median(np.r_[np.linalg.norm(proj[l] - uv[l], axis=1), np.linalg.norm(proj[r] - uv[r], axis=1)])
+            swap = np.median(np.r_[np.linalg.norm(proj[l] - uv[r], axis=1), np.linalg.norm(proj[r] - uv[l], axis=1)])
+            if kept > share * height_px and swap < 0.5 * kept:
+                # read mirrored (facing the other way): labels swapped back, depth about the root reflected
+                both_sides = np.r_[left, right]
+                obs3[both_sides] = obs3[np.r_[right, left]]
+                obs3[both_sides, 2] = 2 * obs3[sk.ROOT, 2] - obs3[both_sides, 2]
+                out[np.r_[left, right]] = m3[np.r_[right, left]]
+                proj[np.r_[left, right]] = proj[np.r_[right, left]]
+                self.counters["limb_3d_swapped"] += 1
+        err = np.linalg.norm(proj - uv, axis=1)
+        for limb in _LIMBS_3D:
+            both = seen[limb] & out[limb]
+            if both.any() and np.median(err[limb[both]]) > share * height_px:
+                out[limb] = False
+                self.counters["limb_3d_gated"] += 1
+        return obs3, out
 
     def _calib_for(self, f: Frame):
         """The calibration (recon option `calibration`) for this frame's image size."""

@@ -50,6 +50,9 @@ class _ReconCore:
                                       "options or depth", choices=("auto", "on", "off"))
     foot_lift: bool = option(True, "the emitted body moves along the floor normal so that its feet in contact rest "
                                    "on the floor (the pose and the foot speeds along it are unchanged)")
+    limb_3d_gate: float = option(0.2, "a limb pair whose 3D projects onto the other side's 2D is swapped back "
+                                       "(depth reflected: read facing the other way), a limb whose 3D still lies "
+                                       "this share of the body's 2D height off its 2D is dropped (0: off)")
     camera_height_m: float | None = option(None, "the floor given: camera height above it (else fitted)", "m")
     camera_pitch_deg: float | None = option(None, "the floor given: camera pitch (else fitted)", "deg")
     camera_roll_deg: float | None = option(None, "the floor given: camera roll about its optical axis (else 0 "

@@ -109,6 +109,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
     kp3d              -- auto | camera (absolute: depth) | relative (shape only + coarse root) | off
     foot_lift         -- the emitted body moves along the floor normal so that its feet in
                          contact rest on the floor (nodes/_floor.FootLift; meta floor.lift_m)
+    limb_3d_gate      -- a limb pair's 3D read mirrored against its 2D is swapped back, a limb's
+                         3D this share of the body's 2D height off its 2D dropped (_gate_3d; 0: off)
     camera_height_m, camera_pitch_deg, camera_roll_deg -- the floor given as options (else
                          fitted; roll 0 when not given)
     shape_s, refine_s -- bone lengths: estimated over shape_s, refined until refine_s, then held
@@ -137,7 +139,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
                  foot_lift: bool = True, lock_onset: bool = False, onset_radius_m: float = 0.05,
-                 camera_roll_deg: float | None = None, **params):
+                 camera_roll_deg: float | None = None, limb_3d_gate: float = 0.2, **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
         super().__init__(**params)
@@ -171,6 +173,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.floor = FloorEstimate(camera_height_m, camera_pitch_deg, camera_roll_deg=camera_roll_deg)
         self.lift = None if not foot_lift else FootLift(**(GIVEN_LIFT if camera_height_m is not None else {}))
         self.lock_onset, self.onset_radius_m = bool(lock_onset), float(onset_radius_m)
+        self.limb_3d_gate = float(limb_3d_gate)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
         self.last_track = -1
@@ -272,6 +275,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.last_t = frame.t_ns
         uv, conf, obs3, m3, contact, evidence, person, has_contacts = self._observe(frame)
         cam, intr = self._camera(frame)
+        if self._rel3d(frame) and m3.any():
+            obs3, m3 = self._gate_3d(uv, conf, obs3, m3, cam)
         obs3_measured = obs3                     # the lengths are measured at the 3D keypoints' own size
         if self._sized_by_floor(frame, m3):      # their shape at the floor's size: the same image
             obs3 = np.where(m3[:, None], obs3 * self.lengths.gain, obs3)

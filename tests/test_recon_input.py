@@ -1,0 +1,56 @@
+"""ReconNode's input side (nodes/_recon_input.py): limbs whose 3D keypoints disagree with their
+own 2D (a detector reading the person facing the other way in 3D only) are swapped back or
+dropped before the solve."""
+import numpy as np
+
+from planted.kinematics import skeleton as sk
+from planted.nodes._recon_input import _LIMBS_3D
+from planted.nodes.recon import ReconNode
+from planted.stream.layout import INDEX
+
+CAM = (1500.0, 1500.0, 540.0, 960.0)                  # fx, fy, cx, cy of a portrait 1080 x 1920 image
+
+
+def _body():
+    """(J, 3) a body 3.5 m in front of the camera (y down), facing it, in a wide side step,
+    the left foot a little forward, the arms out, and its 2D (J, 2) px, conf (J,), mask (J,)."""
+    p = sk.rest_pose() * [1, -1, -1]                 # facing the camera: its left on the image's right
+    p[[INDEX[n] for n in ("LKnee", "LAnkle", "LHeel", "LBigToe", "LSmallToe")]] += [0.3, 0.0, -0.1]
+    p = p + [0.1, 0.0, 3.5]
+    uv = np.c_[CAM[0] * p[:, 0] / p[:, 2] + CAM[2], CAM[1] * p[:, 1] / p[:, 2] + CAM[3]]
+    seen = np.arange(sk.J) < 25                       # the torso joints are never observed
+    return p, uv, seen.astype(float), seen
+
+
+def _mirrored(p):
+    """The same body read facing the other way: left and right exchanged, depth reflected
+    about the root (its 2D stays where it was)."""
+    m = p.copy()
+    for left, right in ((_LIMBS_3D[0], _LIMBS_3D[2]), (_LIMBS_3D[1], _LIMBS_3D[3])):
+        m[np.r_[left, right]] = p[np.r_[right, left]]
+        m[np.r_[left, right], 2] = 2 * p[sk.ROOT, 2] - m[np.r_[left, right], 2]
+    return m
+
+
+def test_a_limb_read_mirrored_in_3d_is_swapped_back():
+    node = ReconNode()
+    p, uv, conf, seen = _body()
+    obs, m3 = node._gate_3d(uv, conf, p.copy(), seen, CAM)              # agrees with its 2D: as it is
+    assert np.array_equal(obs, p) and np.array_equal(m3, seen)
+    obs, m3 = node._gate_3d(uv, conf, _mirrored(p), seen, CAM)
+    assert np.allclose(obs[seen], p[seen], atol=1e-9) and np.array_equal(m3, seen)
+    assert node.counters["limb_3d_swapped"] == 2 and node.counters["limb_3d_gated"] == 0
+    off = ReconNode(limb_3d_gate=0)                                      # the option turns it off
+    obs, _ = off._gate_3d(uv, conf, _mirrored(p), seen, CAM)
+    assert np.array_equal(obs, _mirrored(p))
+
+
+def test_a_limb_whose_3d_is_far_from_its_2d_is_dropped():
+    node = ReconNode()
+    p, uv, conf, seen = _body()
+    bad = p.copy()
+    arm = [INDEX[n] for n in ("RShoulder", "RElbow", "RWrist")]
+    bad[arm] += [0.0, -0.6, 0.0]                      # the right arm's 3D 60 cm off (its 2D is right)
+    obs, m3 = node._gate_3d(uv, conf, bad, seen, CAM)
+    assert not m3[arm].any() and m3[seen & ~np.isin(np.arange(sk.J), arm)].all()
+    assert node.counters["limb_3d_gated"] == 1
