@@ -74,7 +74,7 @@ def add_camera_options(p) -> None:
                         "docs/formats.md): its intrinsics go to the reconstruction (and the pose model)")
     p.add_argument("--camera-floor", type=_number(-1e3, 1e3), nargs="?", const=0.0, metavar="Z_M",
                    help="with --camera extrinsics: the floor is the plane up = Z_M of the calibration's world "
-                        "(default 0): camera height and pitch go to the reconstruction as given")
+                        "(default 0): camera height, pitch and roll go to the reconstruction as given")
 
 
 def camera_params(spec: str, floor_z_m: float | None, source_cls: str) -> dict:
@@ -91,10 +91,12 @@ def camera_params(spec: str, floor_z_m: float | None, source_cls: str) -> dict:
         if not cal.has_extrinsics:
             raise ConfigError(f"--camera-floor: {spec} has no extrinsics (rotation, translation)")
         recon["camera_height_m"], recon["camera_pitch_deg"] = cal.floor_pose(floor_z_m)
+        recon["camera_roll_deg"] = cal.roll_deg_from_extrinsics()
     elif cal.height_m is not None:
         recon["camera_height_m"] = cal.height_m
-        if cal.pitch_deg is not None:
-            recon["camera_pitch_deg"] = cal.pitch_deg
+        for key, v in (("camera_pitch_deg", cal.pitch_deg), ("camera_roll_deg", cal.roll_deg)):
+            if v is not None:
+                recon[key] = v
     out = {"recon": recon}
     if source_cls.endswith((":VideoSource", ":WebcamSource")):
         out["source"] = {"calib": spec}
@@ -112,6 +114,15 @@ def parse_params(items: list[str]) -> dict:
         if isinstance(v, float) and not math.isfinite(v):
             raise UsageError(f"--param {item!r}: want a finite number")
         out.setdefault(node, {})[name] = v
+    return out
+
+
+def layer_params(*layers: dict) -> dict:
+    """{node: {key: value}} layers merged in rising precedence (a later layer's key wins)."""
+    out: dict = {}
+    for layer in layers:
+        for node, p in layer.items():
+            out.setdefault(node, {}).update(p)
     return out
 
 
@@ -156,16 +167,12 @@ def build(args) -> graphs.Graph:
     else:
         if not args.source or not args.sink:
             raise UsageError("need a graph file, or --source SPEC and at least one --sink SPEC")
-        merged = {node: dict(p) for node, p in QUALITY[quality].items()}
-        for node, p in params.items():
-            merged.setdefault(node, {}).update(p)
-        if recon:
-            merged.setdefault("recon", {}).update(recon)
+        camera = {}
         if args.camera:
             from planted.stream.specs import SOURCES, split_spec
             kind, _ = split_spec(args.source, SOURCES, "source")
-            for node, p in camera_params(args.camera, args.camera_floor, SOURCES[kind]).items():
-                merged.setdefault(node, {}).update(p)
+            camera = camera_params(args.camera, args.camera_floor, SOURCES[kind])
+        merged = layer_params(QUALITY[quality], params, {"recon": recon} if recon else {}, camera)
         g = graphs.standard_graph(args.source, args.sink, merged, people=getattr(args, "people", 1))
     if args.transport:
         g.runtime.transport = args.transport
