@@ -168,10 +168,15 @@ def test_two_people_end_to_end_through_every_sink(tmp_path):
     assert len(lines) == 2 * n and [x["frame"] for x in lines] == [i for i in range(n) for _ in (0, 1)]
     tracks = {x["meta"]["track"] for x in lines}
     assert len(tracks) == 2
-    # each track is one person all through: its reconstructed root moves one way, the other's the other
-    roots = {t: np.array([x["root"][:3] for x in lines if x["meta"]["track"] == t]) for t in tracks}
-    dx = sorted(np.sign(r[-1, 0] - r[0, 0]) for r in roots.values())
-    assert dx == [-1, 1], {t: r[[0, -1], 0] for t, r in roots.items()}
+    # each track is one person all through: its keypoints move one way, the other's the other,
+    # and its reconstruction stays on its own side of the camera (never the other person's state).
+    # (Not the root's motion: these people glide with their feet on the floor, so their feet
+    # are held where they stand, and the body mostly with them since the stage-2 pose prior.)
+    hips = {t: np.array([x["keypoints2d"][8][0] for x in lines if x["meta"]["track"] == t]) for t in tracks}
+    assert sorted(np.sign(h[-1] - h[0]) for h in hips.values()) == [-1, 1], hips
+    roots = {t: np.array([x["root"][0] for x in lines if x["meta"]["track"] == t]) for t in tracks}
+    sides = [np.sign(r) for r in roots.values()]
+    assert all((s == s[0]).all() for s in sides) and sides[0][0] != sides[1][0], roots
     from planted.stream.take_stats import take_figures, tracks_in
     assert sorted(tracks_in(out / "f.jsonl")) == sorted(tracks)             # planted demo --people: per track
     assert [take_figures(out / "f.jsonl", t).frames for t in tracks] == [n, n]
