@@ -37,7 +37,7 @@ class _ReconCore:
     lock_unseen: bool = option(True, "a lock may start on an unseen (occluded, outside) foot point when "
                                      "its contact state says so")
     lock_onset: bool = option(True, "a lock whose foot point hardly moved since the frame before is held to that "
-                                    "frame too (a dash's 2-frame stance found on its 2nd frame)")
+                                    "frame too (a dash's 2-frame stance found on its 2nd frame); causal contacts only")
     onset_radius_m: float = option(0.05, "lock_onset: 'hardly moved' is less than this in the image, at its depth", "m")
     prob_span: float = option(0.0, "lock strength ramps from p = 0.5 to 0.5 + prob_span (0: the state alone: a "
                                    "partial lock hardly holds a run's 2-4-frame stance)")

@@ -237,9 +237,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         since t - 1 (under `onset_radius_m` at its depth): the foot was down already, the
         contact model saw it a frame late (a dash's 2-frame stance found on its 2nd frame),
         so frame t is held to t - 1 too. A foot still coming down (its lock on time) moves
-        more and keeps the plain rule, or it would be held where it was in the air."""
+        more and keeps the plain rule, or it would be held where it was in the air. Only for
+        contacts from the causal model (meta contacts_variant): the centred model and contact
+        states from elsewhere (labels) are on time, and holding their first frame to the one
+        before holds the foot where it was in the air (a run with true contacts: PA-MPJPE
+        45.8 -> 49.9 mm, skate 1.8 -> 3.2 mm/frame)."""
         rows = self.rows
-        start = (lock[:-1] == 0) & (lock[1:] > 0)
+        causal = np.array([r.frame.meta.get("contacts_variant") == "causal" for r in rows])
+        start = (lock[:-1] == 0) & (lock[1:] > 0) & causal[1:, None]
         if not start.any():
             return start
         fx, fy = cam[0], cam[1]

@@ -121,12 +121,15 @@ def make_obs(clip: mocap.Clip, seed: int, max_frames: int, camera: int = 0) -> O
     return Obs(clip.key, take, kp3d, gt_cam, data.body25_m.astype(np.float64), data.contacts[:n])
 
 
-def _frames(obs: Obs, kp2d, kp3d, contact_state=None, intrinsics: bool = True):
-    """contact_state: (F, 4) bool, or a pair (states (F, 4) bool, probabilities (F, 4)).
-    intrinsics=False: frames carry no camera (the node assumes one)."""
-    probs = None
+def _frames(obs: Obs, kp2d, kp3d, contact_state=None, intrinsics: bool = True, variant: str | None = None):
+    """contact_state: (F, 4) bool, or a pair (states (F, 4) bool, probabilities (F, 4)): the
+    contact model's, meta contacts_variant = `variant` (default "causal"; ContactNode says which
+    it is, and ReconNode's lock_onset acts on causal contacts only). intrinsics=False: frames
+    carry no camera (the node assumes one)."""
+    probs, meta = None, {}
     if isinstance(contact_state, tuple):
         contact_state, probs = contact_state
+        meta = {"contacts_variant": variant or "causal"}
     for t in range(len(kp2d)):
         arrays = {"keypoints2d": np.asarray(kp2d[t], np.float32), "keypoints3d": np.asarray(kp3d[t], np.float32)}
         if contact_state is not None:
@@ -134,7 +137,7 @@ def _frames(obs: Obs, kp2d, kp3d, contact_state=None, intrinsics: bool = True):
         if probs is not None:
             arrays["contacts"] = np.asarray(probs[t], np.float32)
         yield Frame(frame=t, t_ns=int(obs.take.t_ns[t]), source=f"synth:{obs.key}",
-                    camera=obs.take.cam.camera if intrinsics else None, arrays=arrays)
+                    camera=obs.take.cam.camera if intrinsics else None, arrays=arrays, meta=dict(meta))
 
 
 def run_cleanup(obs: Obs):
@@ -174,8 +177,9 @@ def body25_joints(g) -> np.ndarray:
     return g["joints"].astype(np.float64)[[names.index(n) for n in BODY_25]]
 
 
-def run_recon(obs: Obs, k2d, k3d, contact_state=None, intrinsics: bool = True, **params):
-    """ReconNode over the take. Returns world joints (F, 25, 3) as emitted (the BODY_25
+def run_recon(obs: Obs, k2d, k3d, contact_state=None, intrinsics: bool = True, variant: str | None = None,
+              **params):
+    """ReconNode over the take (variant: the contact model's, see `_frames`). Returns world joints (F, 25, 3) as emitted (the BODY_25
     joints, picked by name), camera-frame joints (F, 25, 3), per-frame seconds, lag."""
     from planted.nodes.recon import ReconNode
     node = ReconNode(**params)
@@ -190,7 +194,7 @@ def run_recon(obs: Obs, k2d, k3d, contact_state=None, intrinsics: bool = True, *
             j = body25_joints(g)
             world.append(j)
             cam.append(node.floor.to_camera(j))
-    for f in _frames(obs, k2d, k3d, contact_state, intrinsics):
+    for f in _frames(obs, k2d, k3d, contact_state, intrinsics, variant):
         t0 = time.perf_counter()
         out = node.process(f)
         ts.append(time.perf_counter() - t0)
@@ -317,7 +321,7 @@ def method_outputs(obs: Obs, method: str, clean=None, states=None, params=None, 
         return run_recon(obs, clean[0], clean[1], states, intrinsics=False, **params)
     if method == "replay":
         from planted.nodes.recon import QUALITY
-        return run_recon(obs, clean[0], clean[1], centred, **{**params, **QUALITY["replay"]["recon"]})
+        return run_recon(obs, clean[0], clean[1], centred, variant="centred", **{**params, **QUALITY["replay"]["recon"]})
     return run_recon(obs, clean[0], clean[1], obs.contacts, **params)
 
 
