@@ -179,6 +179,20 @@ def test_runs_per_motion_type_cover_every_type():
     assert E.motion_type(mocap.Clip("x", None, "reactidle", "idle", "acted", 1, "007")) == "idle"
 
 
+def test_lock_onset_leaves_on_time_contacts_alone():
+    """The onset rule corrects the causal contact model's lateness: contacts that are on time
+    (true states, or the centred model's) are not held to the frame before (it would hold the
+    foot where it was in the air), so lock_onset on and off give the same output; the same
+    centred contacts marked causal do change it."""
+    obs, clean = _take("run", 60)
+    go = lambda cs, **kw: E.run_recon(obs, clean[0], clean[1], cs, **kw)[0]     # noqa: E731
+    assert np.array_equal(go(obs.contacts), go(obs.contacts, lock_onset=False))
+    centred = E.run_contacts(obs, clean[0], clean[1], "centred")
+    on = go(centred, variant="centred")
+    assert np.array_equal(on, go(centred, variant="centred", lock_onset=False))
+    assert not np.array_equal(go(centred, variant="causal"), go(centred, variant="causal", lock_onset=False))
+
+
 def test_lock_onset_plants_a_dash():
     """A dash (test split, predicted contacts): its 2-3-frame stances are found a frame late, so
     a plain lock lasts one frame and the zero-velocity term (t-1 and t) never acts;
