@@ -49,7 +49,7 @@ class Hysteresis:
     """Per-point on/off thresholds plus a minimum time in each state (frames), no look-ahead:
     a state switches as soon as its threshold is crossed, then holds for min_frames."""
 
-    def __init__(self, on: float = 0.6, off: float = 0.4, min_frames: int = 2, n: int = 4):
+    def __init__(self, on: float = 0.5, off: float = 0.4, min_frames: int = 2, n: int = 4):
         if not 0 <= off <= on <= 1:
             raise ValueError(f"need 0 <= off <= on <= 1, got on={on}, off={off}")
         self.on, self.off, self.min_frames, self.n = on, off, int(min_frames), n
@@ -88,7 +88,8 @@ class ContactOptions:
     variant: str = option("causal", "causal: live, no lag; centred: a window around the frame "
                                     "(better AP, lags T - 1 - T // 2 steps)", choices=("causal", "centred"))
     model: str | None = option(None, "an ONNX file (default: models/contact_<variant>.onnx)")
-    on: float = option(0.6, "hysteresis: probability that starts a contact (above off)")
+    on: float = option(0.5, "hysteresis: probability that starts a contact (above off); 0.5, not 0.6: a dash's "
+                            "2-3-frame stance is found a frame sooner (docs/contacts.md)")
     off: float = option(0.4, "hysteresis: probability that ends one; a wider on-off gap flickers less")
     min_frames: int = option(2, "a state is held at least this long after it switches", "frames")
     reset_gap_s: float = option(0.5, "a time step longer than this restarts the window", "s")
@@ -116,7 +117,7 @@ class ContactNode(Node):
     Options = ContactOptions
     reads, emits = (("keypoints2d",),), ("contacts", "contact_state")
 
-    def __init__(self, variant: str = "causal", model: str | None = None, on: float = 0.6,
+    def __init__(self, variant: str = "causal", model: str | None = None, on: float = 0.5,
                  off: float = 0.4, min_frames: int = 2, reset_gap_s: float = 0.5,
                  stride: int | str = "auto", model_fps: float = 30.0, threads: int = 1, **params):
         super().__init__(**params)

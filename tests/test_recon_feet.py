@@ -179,6 +179,16 @@ def test_runs_per_motion_type_cover_every_type():
     assert E.motion_type(mocap.Clip("x", None, "reactidle", "idle", "acted", 1, "007")) == "idle"
 
 
+def test_contacts_start_at_half_plants_a_dash():
+    """ContactNode's hysteresis starts a contact at p > 0.5 (it was 0.6): on a dash the causal
+    model's probability at a stance's first frames is often 0.5-0.6, and the state a frame
+    sooner lowers the skate (6.0 -> 5.4 mm/frame on these 99 frames)."""
+    obs, clean = _take("dash", 99)
+    go = lambda **kw: _score(obs, E.run_recon(obs, clean[0], clean[1], E.run_contacts(obs, clean[0], clean[1], **kw)))  # noqa: E731
+    old, new = go(on=0.6), go()
+    assert new["skate"] < 0.95 * old["skate"], (old, new)
+
+
 def test_lock_onset_leaves_on_time_contacts_alone():
     """The onset rule corrects the causal contact model's lateness: contacts that are on time
     (true states, or the centred model's) are not held to the frame before (it would hold the
