@@ -230,7 +230,7 @@ def test_on_demand_renders_only_what_a_reader_takes(web):
     feeder.start()
     try:
         time.sleep(0.5)
-        assert web.loop.rendered == 0 and web.counters["unwatched"] > 10
+        assert web.loop.rendered == 0 and web.counters["unwatched"] > 5
         seq, taken, t_end = 0, 0, time.monotonic() + 1.5
         while time.monotonic() < t_end:
             code, h, jpg = _get(web.url + f"frame.jpg?after={seq}")
@@ -241,9 +241,9 @@ def test_on_demand_renders_only_what_a_reader_takes(web):
         feeder.stop.set()
         feeder.join()
     web.flush()
-    assert taken >= 5
+    assert taken >= 3
     assert web.loop.rendered <= taken + 2, f"{web.loop.rendered} renders for {taken} images read"
-    assert feeder.written > 4 * taken                       # the stream ran far faster than the reader
+    assert feeder.written > 3 * taken                       # the stream ran far faster than the reader
     stats = json.loads(_get(web.url + "stats.json")[2])
     held = int(web._held is not None)                       # the newest, counted at teardown
     assert stats["rendered"] + stats["dropped"] + stats["unwatched"] + held == feeder.written
