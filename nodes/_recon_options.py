@@ -39,6 +39,8 @@ class _ReconCore:
     lock_onset: bool = option(True, "a lock whose foot point hardly moved since the frame before is held to that "
                                     "frame too (a dash's 2-frame stance found on its 2nd frame)")
     onset_radius_m: float = option(0.05, "lock_onset: 'hardly moved' is less than this in the image, at its depth", "m")
+    onset_speed_mps: float = option(1.5, "lock_onset only while the body moves at least this fast (0: always; "
+                                         "a standing person lost pose with it)", "m/s")
     prob_span: float = option(0.0, "lock strength ramps from p = 0.5 to 0.5 + prob_span (0: the state alone: a "
                                    "partial lock hardly holds a run's 2-4-frame stance)")
     contact_threshold: float = option(0.5, "probability threshold when only contacts (no contact_state) arrive")

@@ -139,7 +139,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
                  foot_lift: bool = True, lock_onset: bool = True, onset_radius_m: float = 0.05,
-                 camera_roll_deg: float | None = None, limb_3d_gate: float = 0.2, **params):
+                 onset_speed_mps: float = 1.5, camera_roll_deg: float | None = None, limb_3d_gate: float = 0.2, **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
         super().__init__(**params)
@@ -173,6 +173,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.floor = FloorEstimate(camera_height_m, camera_pitch_deg, camera_roll_deg=camera_roll_deg)
         self.lift = None if not foot_lift else FootLift(**(GIVEN_LIFT if camera_height_m is not None else {}))
         self.lock_onset, self.onset_radius_m = bool(lock_onset), float(onset_radius_m)
+        self.onset_speed_mps = float(onset_speed_mps)
         self.limb_3d_gate = float(limb_3d_gate)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
@@ -207,7 +208,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         zv = np.zeros((W, 4))
         zv[1:] = np.minimum(lock[1:], lock[:-1])
         emit_foot = lock * emitted[:, None]
-        if self.lock_onset and cam is not None and W > 1:
+        if self.lock_onset and cam is not None and W > 1 and self._fast_enough_for_onset():
             onset = self._late_onset(lock, cam)
             zv[1:] = np.where(onset, lock[1:], zv[1:])
             # The frame before is shown already: hold its foot point as a locked emitted one
@@ -231,6 +232,15 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             floor=lock * use_floor,         # never / ground: every lock is 0, so are these
             plane=self.floor.plane, penetration=use_floor, zv_image=self.zv_image,
             weights=self.weights)
+
+    def _fast_enough_for_onset(self) -> bool:
+        """lock_onset only while the body moves at least onset_speed_mps (0: always): the
+        held onset is for the short stances of fast motion; a person standing (idle) lost
+        pose with it (test idle PA-MPJPE 32.8 -> 34.9 mm)."""
+        if self.onset_speed_mps <= 0:
+            return True
+        v = self._root_velocity()
+        return v is not None and float(np.linalg.norm(v)) >= self.onset_speed_mps
 
     def _late_onset(self, lock: np.ndarray, cam) -> np.ndarray:
         """(W - 1, 4) bool: a lock starts at t while its foot point's detection hardly moved
