@@ -308,3 +308,23 @@ def test_locked_legs_keep_stage_1_pose_while_the_depth_jitters(walk):
            for name, p in (("stage1", {"stage2": False}), ("off", {"sigma_pose1_m": 0.0}), ("on", {}))}
     # measured: stage 1 5.7, off 8.4, on 6.5 mm (the gap to stage 1 2.7 -> 0.8)
     assert err["on"] - err["stage1"] < 0.5 * (err["off"] - err["stage1"]), err
+
+
+def test_onset_hold_only_in_fast_motion(walk):
+    """onset_speed_mps: the lock-onset hold (made for a dash's 2-frame stances) is off for a
+    person standing still (it cost the idle takes 5 mm PA-MPJPE) and on for fast motion."""
+    take, kp2d, kp3d = walk
+    frames = list(_frames(take, kp2d, kp3d))
+    standing = [Frame(frame=i, t_ns=int(take.t_ns[i]), source="test", camera=frames[0].camera,
+                      arrays=dict(frames[0].arrays)) for i in range(12)]
+    fast = [Frame(frame=i, t_ns=int(take.t_ns[i]), source="test", camera=f.camera, arrays=f.arrays)
+            for i, f in enumerate(frames[::3][:12])]          # the walk at 3x its speed: ~4 m/s
+    for seq, want in ((standing, False), (fast, True)):
+        node = ReconNode()
+        for f in seq:
+            node.process(f)
+        assert node._fast_enough_for_onset() is want
+        always = ReconNode(onset_speed_mps=0.0)
+        for f in seq:
+            always.process(f)
+        assert always._fast_enough_for_onset()
