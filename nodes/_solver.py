@@ -30,12 +30,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import os
+
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from planted.kinematics import skeleton as sk
+from planted.nodes import _assembly as _asm
 from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 
 
@@ -45,6 +48,11 @@ from planted.stream.layout import FOOT_POINT_INDEX, INDEX
 # reduction is not guaranteed bit-identical. OMP_NUM_THREADS is read when numpy loads, too
 # early for a node, so the limit is set in the loaded libraries (threadpoolctl; it persists).
 threadpool_limits(limits=1, user_api="blas")
+# LAPACK's banded Cholesky itself (what scipy.linalg.cholesky_banded / cho_solve_banded
+# call, without their argument handling: ~0.1 ms per frame).
+_PBTRF, _PBTRS = sla.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
+# The compiled assembly of the normal equations (nodes/_assembly.py); False: the numpy one.
+COMPILED = os.environ.get("PLANTED_COMPILED", "1") != "0"
 
 J = sk.J
 NV = 3 * J                      # variables per frame
@@ -98,6 +106,10 @@ class Weights:
                      observable (sigma_bend 0.01-0.001 in those frames did not help: the twist
                      stayed free). Real take, JSON, cam01 + cam04, live PA-MPJPE none / K:
                      off 186.9 / 243.1, 0.01: 166.1 / 180.2, 0.001: 135.3 / 133.9 mm (0: off)
+    sigma_pose1_m -- stage 2 keeps each frame's root-relative leg pose (x_j - x_root) near the stage-1
+                     result of the same solve (Problem.pose1_m), Huber (0: off): a lock is then met
+                     by moving the whole body (its depth is nearly free for the 2D term) rather
+                     than by bending the legs of the locked foot
     huber         -- robust 2D/3D observation residuals beyond this many sigmas (IRLS)
     damping       -- Marquardt damping (times diag(J^T J)) of stage 1
     damping2      -- stage 2 damping: the LM analogue of the paper's one-tenth learning rate
@@ -119,6 +131,7 @@ class Weights:
     sigma_bend: float = 0.2
     sigma_trunk_2d_m: float = 0.001
     sigma_pelvis_m: float = 0.0
+    sigma_pose1_m: float = 0.015
     huber: float = 2.5
     damping: float = 1e-4
     damping2: float = 1e-3
@@ -152,6 +165,7 @@ class Problem:
     floor: np.ndarray
     plane: tuple = (np.array([0.0, -1.0, 0.0]), 1.5)
     emit_foot: np.ndarray | None = None         # (W, 4) lock weights of emitted foot points
+    pose1_m: np.ndarray | None = None           # (W, J, 3) stage 1's result (sigma_pose1_m)
     penetration: bool = False
     zv_image: bool = False
     weights: Weights = field(default_factory=Weights)
@@ -160,8 +174,9 @@ class Problem:
         """The sub-problem of frames start..W-1 (same terms, fewer frames)."""
         per_frame = ("uv_px", "conf2d", "zref_m", "obs3d_m", "mask3d", "emit_m", "emitted", "zv", "floor")
         kw = {k: getattr(self, k)[start:] for k in per_frame}
-        if self.emit_foot is not None:
-            kw["emit_foot"] = self.emit_foot[start:]
+        for k in ("emit_foot", "pose1_m"):
+            if getattr(self, k) is not None:
+                kw[k] = getattr(self, k)[start:]
         if len(kw["zv"]):
             kw["zv"] = kw["zv"].copy()
             kw["zv"][0] = 0.0                    # its previous frame is not in the sub-problem
@@ -202,7 +217,8 @@ def _eye(s, n):
                 _EYES.clear()
             e = _EYES[key] = np.broadcast_to(np.asarray(s, np.float64), (n,))
         return e
-    return np.broadcast_to(np.asarray(s, np.float64), (n,))
+    s = np.asarray(s, np.float64)
+    return s if s.shape == (n,) else np.broadcast_to(s, (n,))
 
 
 _EYES: dict = {}
@@ -243,13 +259,13 @@ def _window(W: int) -> dict:
 
 def _huber(r: np.ndarray, k: float) -> np.ndarray:
     """IRLS scale sqrt(w) per residual row (norm over the row), Huber with threshold k."""
-    n = np.linalg.norm(r, axis=1)
+    n = np.sqrt(np.add.reduce(r * r, axis=1))          # np.linalg.norm's own sum, without its overhead
     return np.sqrt(np.where(n > k, k / np.maximum(n, 1e-12), 1.0))
 
 
 def _dist_term(x, t, a, b, target, sigma, key=None):
     d = x.reshape(-1, 3)[t * J + a] - x.reshape(-1, 3)[t * J + b]       # x[t, a] - x[t, b]
-    n = np.linalg.norm(d, axis=-1)
+    n = np.sqrt(np.add.reduce(d * d, axis=-1))
     u = d / np.maximum(n, 1e-9)[:, None]
     r = ((n - target) / sigma)[:, None]
     ja = (u / sigma)[:, None, :]
@@ -367,7 +383,30 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
                                   np.tile(d, len(t2)), w.sigma_trunk_2d_m))
     if stage >= 2:
         out += _contact_terms(x, pb)
+        if w.sigma_pose1_m > 0 and pb.pose1_m is not None:
+            out.append(_pose1_term(x, pb))
     return out
+
+
+# The legs only: the upper body follows its own observations (all joints held: 2 per type, 150
+# frames, PA-MPJPE novel / test 41.24 / 40.43 mm against 40.89 / 39.56 with the legs only).
+_POSE1_JOINTS = np.array([INDEX[f"{s}{n}"] for s in "LR" for n in ("Hip", "Knee", "Ankle", "Heel", "BigToe", "SmallToe")])
+
+
+def _pose1_term(x: np.ndarray, pb: Problem) -> Term:
+    """Stage 2's pull towards stage 1's root-relative leg pose: rows (W * 12, 3),
+    ((x_k - x_root) - (x1_k - x1_root)) / sigma, Huber. Why: at lag 0 the body's depth wanders
+    from frame to frame while a locked foot stays where the lock began; without this the
+    locked leg absorbed the difference (novel heels 55 mm against stage 1's 48)."""
+    W, s = pb.W, 1.0 / pb.weights.sigma_pose1_m
+    k = np.tile(_POSE1_JOINTS, W)
+    t = np.repeat(np.arange(W), len(_POSE1_JOINTS))
+    root = np.full(len(t), sk.ROOT)
+    rel = (x[t, k] - x[t, root]) - (pb.pose1_m[t, k] - pb.pose1_m[t, root])
+    r = rel * s
+    h = _huber(r, pb.weights.huber) * s
+    return Term(r * (h / s)[:, None], [(_base(t, k), _eye(h, len(t))), (_base(t, root), _eye(-h, len(t)))],
+                key=("pose1", W))
 
 
 _ROD = np.array([sk.ROOT, sk.SPINE, sk.CHEST, sk.INDEX["Neck"]])     # MidHip-Spine-Chest-Neck
@@ -562,6 +601,72 @@ def _hessian_entries(tm: Term, n: int):
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):
     """J^T J in lower banded form (BAND + 1, n), J^T r (n,), and the cost 0.5 |r|^2.
 
+    Compiled (nodes/_assembly.py: one kernel call per term, the same sums in the same order
+    as `normal_equations_numpy`, so the same values; the band comes column-major, a
+    transposed view, which LAPACK reads without a copy). COMPILED False (PLANTED_COMPILED=0
+    in the environment): the numpy assembly."""
+    if not COMPILED:
+        return normal_equations_numpy(x, pb, stage)
+    n = pb.W * NV
+    band = min(BAND, n - 1)
+    ld = band + 1
+    ab, g, cost, const, bad = np.zeros(ld * n), np.zeros(n), 0.0, [], 0
+    for tm in terms(x, pb, stage):
+        cost += 0.5 * float(np.sum(tm.r * tm.r))
+        if tm.const is not None:
+            const.append(_const_hessian(tm, n, ld * n))
+        r = np.ascontiguousarray(tm.r, np.float64)
+        b = [np.ascontiguousarray(b, np.int64) for b, _ in tm.slots]
+        j = [np.ascontiguousarray(j, np.float64) for _, j in tm.slots]
+        j = [a if a.ndim == 3 else a.reshape(-1, 1, 1) for a in j]    # a scalar slot as (N, 1, 1)
+        if len(b) <= 4:                          # one kernel call for the whole term
+            k = len(b)
+            bad += _asm.term(ab, g, ld, band, r, k, *(b + [_NO_BASE] * (4 - k)), *(j + [_NO_JAC] * (4 - k)),
+                             tm.const is None)
+            continue
+        for ba, ja in zip(b, j):
+            _asm.grad(g, ba, ja, r)
+        if tm.const is None:
+            for ia in range(len(b)):
+                for ib in range(ia, len(b)):
+                    bad += _asm.pair(ab, ld, band, b[ia], b[ib], j[ia], j[ib], ia == ib)
+    assert bad == 0, "term couples frames further apart than the band"
+    idx, val = _const_entries(const, n, ld)
+    ab[idx] += val
+    return ab.reshape(n, ld).T, g, cost
+
+
+_NO_BASE, _NO_JAC = np.zeros(0, np.int64), np.zeros((0, 1, 1))      # unused slots of _asm.term
+_CONST_ENTRIES: dict = {}
+
+
+def _const_entries(const: list, n: int, ld: int) -> tuple[np.ndarray, np.ndarray]:
+    """The constant terms' summed J^T J as (indices into the column-major band, values),
+    nonzero entries only (a few diagonals; adding a zero changes no value, at most the sign
+    of a zero)."""
+    key = (tuple(const), n, ld)
+    e = _CONST_ENTRIES.get(key)
+    if e is None:
+        if len(_CONST_ENTRIES) > 256:
+            _CONST_ENTRIES.clear()
+        cs = np.broadcast_to(_const_sum(const), (ld * n,))
+        nz = np.flatnonzero(cs)
+        d, c = np.divmod(nz, n)
+        e = _CONST_ENTRIES[key] = (c * ld + d, cs[nz].copy())
+    return e
+
+
+def _const_sum(const: list) -> np.ndarray | float:
+    """The constant terms' J^T J, summed once per combination (cached)."""
+    ckey = tuple(const)
+    if ckey not in _CONST_CACHE:
+        _CONST_CACHE[ckey] = sum(_CONST_CACHE[k] for k in const) if const else 0.0
+    return _CONST_CACHE[ckey]
+
+
+def normal_equations_numpy(x: np.ndarray, pb: Problem, stage: int):
+    """`normal_equations` assembled with numpy (the reference of the compiled assembly).
+
     The indices of every entry depend only on the terms' structure (which joints of which
     frames they hold), which repeats from frame to frame: they are computed once per
     structure (`_plan`) and only the values are built per call, in the same order, so the
@@ -587,10 +692,7 @@ def normal_equations(x: np.ndarray, pb: Problem, stage: int):
         else:
             hv += _pair_values(tm, tp)
     ab = np.bincount(hi, np.concatenate(hv), minlength=size)
-    ckey = tuple(const)
-    if ckey not in _CONST_CACHE:                 # the constant terms, summed once
-        _CONST_CACHE[ckey] = sum(_CONST_CACHE[k] for k in const) if const else np.zeros(size)
-    ab += _CONST_CACHE[ckey]
+    ab += _const_sum(const)
     g = np.bincount(gi, np.concatenate(gv), minlength=n)
     return ab.reshape(band + 1, n), g, cost
 
@@ -622,18 +724,20 @@ def solve(x0: np.ndarray, pb: Problem, stage: int, iterations: int,
             costs.append(c)
             lam = max(lam * 0.3, lam0)
         prev = (x, ab, g, c, diag)
-        abd = ab[:, f0:]                         # a view; cholesky_banded copies it
+        abd = ab[:, f0:]                         # a view; dpbtrf factors a copy
         for _ in range(3):
             abd[0] = diag * (1.0 + lam) + 1e-9
-            try:
-                chol = sla.cholesky_banded(abd, lower=True, check_finite=False)
+            chol, info = _PBTRF(abd, lower=1)
+            if info == 0:
                 break
-            except np.linalg.LinAlgError:       # not positive definite: damp harder, retry
-                lam *= 100.0
+            if info < 0:
+                raise ValueError(f"dpbtrf: illegal value in argument {-info}")
+            lam *= 100.0                        # not positive definite: damp harder, retry
         else:
             break
+        sol, info = _PBTRS(chol, g[f0:], lower=1)
         step = np.zeros(x.size)
-        step[f0:] = -sla.cho_solve_banded((chol, True), g[f0:], check_finite=False)
+        step[f0:] = -sol
         step = step.reshape(x.shape)
         # A crude trust region: no joint moves more than max_step_m in one iteration.
         norm = np.linalg.norm(step, axis=-1).max()

@@ -134,11 +134,11 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  kp3d: str = "auto", camera_height_m: float | None = None,
                  camera_pitch_deg: float | None = None, shape_s: float = 2.0, refine_s: float = 10.0,
                  body_scale: float = 1.0, contact_threshold: float = 0.5, reset_gap_s: float = 1.0,
-                 stage1_frames: int = 4, floor_terms: str = "auto", prob_span: float = 0.35,
+                 stage1_frames: int = 4, floor_terms: str = "auto", prob_span: float = 0.0,
                  relock_frames: int = 6, lock_wait: int = 0, lock_speed_m: float = 0.0,
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
-                 foot_lift: bool = True, lock_onset: bool = False, onset_radius_m: float = 0.05,
+                 foot_lift: bool = True, lock_onset: bool = True, onset_radius_m: float = 0.05,
                  camera_roll_deg: float | None = None, limb_3d_gate: float = 0.2, **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
@@ -206,8 +206,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         lock = np.array([r.lock for r in rows])
         zv = np.zeros((W, 4))
         zv[1:] = np.minimum(lock[1:], lock[:-1])
+        emit_foot = lock * emitted[:, None]
         if self.lock_onset and cam is not None and W > 1:
-            zv[1:] = np.where(self._late_onset(lock, cam), lock[1:], zv[1:])
+            onset = self._late_onset(lock, cam)
+            zv[1:] = np.where(onset, lock[1:], zv[1:])
+            # The frame before is shown already: hold its foot point as a locked emitted one
+            # (1 mm, not 2 cm), so that the new frame comes to it; else both met halfway in the
+            # window and the shown foot still slid (dash skate 14.6 -> 12.9 mm/frame, test).
+            emit_foot[:-1] = np.where(onset & emitted[:-1, None], np.maximum(emit_foot[:-1], lock[1:]), emit_foot[:-1])
         # A given floor sizes the body instead (_size_from_floor): its floor terms cost
         # PA-MPJPE and skate on the real take (video K+floor live 81.7 / 2.4 without them,
         # 82.0 / 2.5 with).
@@ -221,7 +227,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             obs3d_m=np.array([r.obs3d for r in rows]), mask3d=np.array([r.mask3d for r in rows]),
             rel3d=rel3d, lengths_m=self.lengths.value,
             emit_m=np.array([r.emit_cam if r.emitted else np.zeros((sk.J, 3)) for r in rows]),
-            emitted=emitted, emit_foot=lock * emitted[:, None], zv=zv,
+            emitted=emitted, emit_foot=emit_foot, zv=zv,
             floor=lock * use_floor,         # never / ground: every lock is 0, so are these
             plane=self.floor.plane, penetration=use_floor, zv_image=self.zv_image,
             weights=self.weights)
@@ -398,6 +404,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         if two:
             pb = self._problem(cam, rel3d)
             x1 = self.x if x1 is None else x1
+            if self.weights.sigma_pose1_m > 0:
+                pb.pose1_m = x1                  # stage 2 keeps stage 1's root-relative pose
             if self._contacts_active(pb, x1):
                 k2 = self.stage2_frames
                 if W <= k2 + 2:
