@@ -60,8 +60,10 @@ _FEET_LR = np.array([[INDEX[s + n] for n in ("Heel", "BigToe", "SmallToe")] for 
 # look-ahead) and a reconstruction that emits frame t - 12 from a 24-frame window (0.4 s
 # at 30 fps; docs/recon.md measures lags 6, 12, 20).
 # A given floor sizes the body (ReconNode._size_from_floor): the median of the last
-# SIZE_SAMPLES implied sizes, first from SIZE_MIN of them at once, then by at most SIZE_STEP a frame.
-SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 8, 0.002
+# SIZE_SAMPLES implied sizes, first from SIZE_MIN of them at once, then by at most SIZE_STEP a frame
+# (SIZE_MIN 8 / 30 on the real take's video K+floor, live: foot height 16.4 / 18.2 mm, PA 81.8
+# both; on a synthetic run the first 8 came from its first stance: scale 1.15 against 1.04).
+SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 30, 0.002
 GIVEN_FOOT_M = FOOT_HEIGHT_M
 GIVEN_LIFT = {"rate": 0.1, "max_step_m": 0.01}
 QUALITY = {"live": {}, "replay": {"contacts": {"variant": "centred"}, "recon": {"lag": 12, "window": 24}}}
@@ -339,10 +341,12 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         stands too near, its planted feet above the floor. Scaling the window about the
         camera centre by q (positions, the 3D keypoints, the bone lengths, what was emitted)
         keeps every 2D projection and the pose: the solve is the same problem at another
-        size. A foot point p in contact is on the floor (n . p + d = 0) at q = -d / (n . p);
-        q times the current size, over the last SIZE_SAMPLES such points, is the body's size.
-        The first estimate is taken at once, later ones approached by at most SIZE_STEP a
-        frame (a change slides a planted foot along its ray by SIZE_STEP x its distance).
+        size. A foot point p in contact lies FOOT_HEIGHT_M above the floor (n . p + d = that)
+        at q = (FOOT_HEIGHT_M - d) / (n . p); q times the current size, over the last
+        SIZE_SAMPLES such points, is the body's size. The first estimate (from SIZE_MIN
+        points: a few stances; a run's first stance alone gave 1.15-1.21 against about 1.0
+        after) is taken at once, later ones approached by at most SIZE_STEP a frame; the
+        world origin slides so that a planted foot keeps its world x, z meanwhile.
         Before: the 3D keypoints were moved along the root's ray at their own size, the body
         lifted vertically onto the floor (off its 2D: 37 -> 64 px on the real take), and the
         floor terms bent the legs of a body standing at the wrong depth (docs/eval-real.md)."""
