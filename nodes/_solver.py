@@ -109,7 +109,7 @@ class Weights:
     sigma_pose1_m -- stage 2 keeps each frame's root-relative leg pose (x_j - x_root) near the stage-1
                      result of the same solve (Problem.pose1_m), Huber (0: off): a lock is then met
                      by moving the whole body (its depth is nearly free for the 2D term) rather
-                     than by bending the legs of the locked foot
+                     than by bending the legs of the locked foot. Only in frames with 3D keypoints
     huber         -- robust 2D/3D observation residuals beyond this many sigmas (IRLS)
     damping       -- Marquardt damping (times diag(J^T J)) of stage 1
     damping2      -- stage 2 damping: the LM analogue of the paper's one-tenth learning rate
@@ -383,7 +383,7 @@ def terms(x: np.ndarray, pb: Problem, stage: int) -> list[Term]:
                                   np.tile(d, len(t2)), w.sigma_trunk_2d_m))
     if stage >= 2:
         out += _contact_terms(x, pb)
-        if w.sigma_pose1_m > 0 and pb.pose1_m is not None:
+        if w.sigma_pose1_m > 0 and pb.pose1_m is not None and pb.mask3d.any():
             out.append(_pose1_term(x, pb))
     return out
 
@@ -399,14 +399,18 @@ def _pose1_term(x: np.ndarray, pb: Problem) -> Term:
     from frame to frame while a locked foot stays where the lock began; without this the
     locked leg absorbed the difference (novel heels 55 mm against stage 1's 48)."""
     W, s = pb.W, 1.0 / pb.weights.sigma_pose1_m
-    k = np.tile(_POSE1_JOINTS, W)
-    t = np.repeat(np.arange(W), len(_POSE1_JOINTS))
+    # Only in frames with 3D keypoints: from 2D alone stage 1's legs are no pose to keep (real
+    # take, OpenPose JSON, live PA-MPJPE none / K 154.8 / 149.5 mm without the term, 178.0 /
+    # 192.4 with it in every frame; with 3D in every frame, video, nothing changes).
+    frames = np.flatnonzero(pb.mask3d.any(axis=1))
+    k = np.tile(_POSE1_JOINTS, len(frames))
+    t = np.repeat(frames, len(_POSE1_JOINTS))
     root = np.full(len(t), sk.ROOT)
     rel = (x[t, k] - x[t, root]) - (pb.pose1_m[t, k] - pb.pose1_m[t, root])
     r = rel * s
     h = _huber(r, pb.weights.huber) * s
     return Term(r * (h / s)[:, None], [(_base(t, k), _eye(h, len(t))), (_base(t, root), _eye(-h, len(t)))],
-                key=("pose1", W))
+                key=("pose1", W) if len(frames) == W else ("pose1", W, frames.tobytes()))
 
 
 _ROD = np.array([sk.ROOT, sk.SPINE, sk.CHEST, sk.INDEX["Neck"]])     # MidHip-Spine-Chest-Neck

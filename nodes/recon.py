@@ -241,7 +241,13 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         so frame t is held to t - 1 too. A foot still coming down (its lock on time) moves
         more and keeps the plain rule, or it would be held where it was in the air."""
         rows = self.rows
-        start = (lock[:-1] == 0) & (lock[1:] > 0)
+        # Live, only where the frame has 3D keypoints: from 2D alone the body's depth wanders
+        # from frame to frame, and a foot held to the shown frame before pins it there (real take,
+        # OpenPose JSON, live PA-MPJPE none / K 156.1 / 150.7 mm so, 178.0 / 192.4 with the onset
+        # in every frame). With a lag the frame before was solved with look-ahead: replay keeps
+        # it (144.0 / 139.0 against 155.1 / 144.1 without).
+        has3d = np.array([r.mask3d.any() or self.lag > 0 for r in rows])
+        start = (lock[:-1] == 0) & (lock[1:] > 0) & has3d[1:, None]
         if not start.any():
             return start
         fx, fy = cam[0], cam[1]
