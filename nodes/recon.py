@@ -42,7 +42,7 @@ import numpy as np
 
 from planted.kinematics import skeleton as sk
 from planted.nodes import _solver as S
-from planted.nodes._floor import FOOT_HEIGHT_M, FloorEstimate, FootLift, upright
+from planted.nodes._floor import FloorEstimate, FootLift, upright
 from planted.nodes._recon_init import InitMixin, body_up
 from planted.nodes._recon_input import InputMixin
 from planted.nodes._recon_locks import LockMixin
@@ -64,7 +64,12 @@ _FEET_LR = np.array([[INDEX[s + n] for n in ("Heel", "BigToe", "SmallToe")] for 
 # (SIZE_MIN 8 / 30 on the real take's video K+floor, live: foot height 16.4 / 18.2 mm, PA 81.8
 # both; on a synthetic run the first 8 came from its first stance: scale 1.15 against 1.04).
 SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 30, 0.002
-GIVEN_FOOT_M = FOOT_HEIGHT_M
+# Where a given floor puts the foot points in contact (the lift, the size). Physically about
+# _floor.FOOT_HEIGHT_M (2 cm); measured, live foot height |error| on a given floor, 0 / 1 / 2 cm: real
+# take (video K+floor; its support is the lowest still foot point's level) 28.7 / 22.4 / 18.2 mm
+# (K alone 21.7), synthetic novel split (2 per type, 150 frames) 10.0 / 11.7 / 19.4 (estimated
+# floor 13.0). 1 cm is the compromise.
+GIVEN_FOOT_M = 0.01
 GIVEN_LIFT = {"rate": 0.1, "max_step_m": 0.01}
 QUALITY = {"live": {}, "replay": {"contacts": {"variant": "centred"}, "recon": {"lag": 12, "window": 24}}}
 
@@ -347,8 +352,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         stands too near, its planted feet above the floor. Scaling the window about the
         camera centre by q (positions, the 3D keypoints, the bone lengths, what was emitted)
         keeps every 2D projection and the pose: the solve is the same problem at another
-        size. A foot point p in contact lies FOOT_HEIGHT_M above the floor (n . p + d = that)
-        at q = (FOOT_HEIGHT_M - d) / (n . p); q times the current size, over the last
+        size. A foot point p in contact lies GIVEN_FOOT_M above the floor (n . p + d = that)
+        at q = (GIVEN_FOOT_M - d) / (n . p); q times the current size, over the last
         SIZE_SAMPLES such points, is the body's size. The first estimate (from SIZE_MIN
         points: a few stances; a run's first stance alone gave 1.15-1.21 against about 1.0
         after) is taken at once, later ones approached by at most SIZE_STEP a frame; the
@@ -436,7 +441,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         # pose of the skeleton: the rotations of its IK reproduce it by FK (fk_err_mm).
         joints = self.floor.to_world(self.x[e])
         if self.lift is not None and self.floor.known and self.foot_lock != "never":
-            # on a given floor a foot point in contact lies FOOT_HEIGHT_M above it (a fitted
+            # on a given floor a foot point in contact lies GIVEN_FOOT_M above it (a fitted
             # floor passes through the foot points themselves)
             feet_h = joints[FOOT_POINT_INDEX[row.contact >= 0.5], 1] - self.given_foot_m
             joints[:, 1] -= self.lift.update(feet_h)

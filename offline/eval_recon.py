@@ -275,6 +275,13 @@ def true_camera(cam) -> tuple[float, float]:
     return float(centre[1]), float(np.degrees(np.arcsin(-cam.R_cw[2, 1])))
 
 
+def true_roll(cam) -> float:
+    """A virtual camera's roll about its optical axis (deg), as ReconNode's camera_roll_deg
+    means it: the world up (Y) in camera coordinates, turned from straight up towards +x."""
+    up = cam.R_cw[:, 1]
+    return float(np.degrees(np.arctan2(up[0], -up[1])))
+
+
 def camera_in_world(world: np.ndarray, cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per frame, the camera's height (m) and pitch (deg) in a method's world frame, from
     its joints in both frames (F, 25, 3): world = cam @ A + b, rigid (Kabsch). NaN where the
@@ -312,7 +319,8 @@ def method_outputs(obs: Obs, method: str, clean=None, states=None, params=None, 
         return run_recon(obs, clean[0], clean[1], states, **params)
     if method == "given-floor":
         h, pitch = true_camera(obs.take.cam)
-        return run_recon(obs, clean[0], clean[1], states, camera_height_m=h, camera_pitch_deg=pitch, **params)
+        return run_recon(obs, clean[0], clean[1], states, camera_height_m=h, camera_pitch_deg=pitch,
+                         camera_roll_deg=true_roll(obs.take.cam), **params)
     if method == "no-intrinsics":
         return run_recon(obs, clean[0], clean[1], states, intrinsics=False, **params)
     if method == "replay":

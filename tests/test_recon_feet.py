@@ -115,10 +115,10 @@ def test_a_given_floor_keeps_the_2d_and_the_pose(run_scores):
 def test_a_given_floor_sizes_a_small_body(run_scores):
     """3D keypoints 10 % small (as BlazePose's on the real take): the body stands too near the
     camera, its feet above the true floor. With the floor given, the feet in contact on it set
-    the body's size (ReconNode._size_from_floor): the scale comes within 4 % of the truth's
+    the body's size (ReconNode._size_from_floor): the scale comes within 5 % of the truth's
     (0.93 without the floor), feet lower, 2D and skate no worse, the pose the same."""
     est, given = run_scores["small"], run_scores["small, given"]
-    assert est["scale"] < 0.95 and abs(given["scale"] - 1.0) < 0.04, (est, given)
+    assert est["scale"] < 0.95 and abs(given["scale"] - 1.0) < min(0.05, 0.7 * abs(est["scale"] - 1.0)), (est, given)
     assert given["foot_h"] < est["foot_h"] and given["px"] <= est["px"] + 0.1, (est, given)
     assert given["skate"] <= est["skate"] + 0.0003 and abs(given["pa"] - est["pa"]) < 0.0005, (est, given)
 
