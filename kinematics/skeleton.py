@@ -48,6 +48,8 @@ stays representable.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from planted.stream.layout import BODY_25, K25
@@ -56,6 +58,8 @@ from . import quat
 try:                                          # compiled kernels (numba): a declared dependency
     from . import _ik, _retract
 except ImportError:                           # pragma: no cover - only without numba installed
+    _ik = _retract = None
+if os.environ.get("PLANTED_COMPILED", "1") == "0":   # the numpy paths (A/B benches, as nodes/_solver.py)
     _ik = _retract = None
 
 NAMES = tuple(BODY_25) + ("Spine", "Chest")
