@@ -47,6 +47,17 @@ def grad(g, ba, ja, r):
             g[ba[q] + i] += v
 
 
+@nb.njit(nogil=True, cache=True, inline="always")
+def _add(ab, ld, band, r, c, v):
+    """ab[r, c] += v in the lower band (r, c swapped above the diagonal); 1 when outside the band."""
+    if r < c:
+        r, c = c, r
+    if r - c > band:
+        return 1
+    ab[c * ld + r - c] += v
+    return 0
+
+
 @nb.jit(nb.int64(_F1, nb.int64, nb.int64, _I1, _I1, _R3, _R3, nb.boolean), **_OPTS)
 def pair(ab, ld, band, ba, bb, ja, jb, same):
     """ab += the J^T J block of slots a, b (same: a slot with itself). Entries as the numpy
@@ -59,13 +70,7 @@ def pair(ab, ld, band, ba, bb, ja, jb, same):
         for q in range(ba.shape[0]):
             v = ja[q, 0, 0] * jb[q, 0, 0]
             for i in range(3):
-                r, c = ba[q] + i, bb[q] + i
-                if r < c:
-                    r, c = c, r
-                if r - c > band:
-                    bad += 1
-                else:
-                    ab[c * ld + r - c] += v
+                bad += _add(ab, ld, band, ba[q] + i, bb[q] + i, v)
     elif same:
         m = ja.shape[1]
         for q in range(ba.shape[0]):
@@ -86,13 +91,7 @@ def pair(ab, ld, band, ba, bb, ja, jb, same):
                         x = ja[q, 0, 0] * (1.0 if k == i else 0.0) if a_scalar else ja[q, k, i]
                         y = jb[q, 0, 0] * (1.0 if k == j else 0.0) if b_scalar else jb[q, k, j]
                         v += x * y
-                    r, c = ba[q] + i, bb[q] + j
-                    if r < c:
-                        r, c = c, r
-                    if r - c > band:
-                        bad += 1
-                    else:
-                        ab[c * ld + r - c] += v
+                    bad += _add(ab, ld, band, ba[q] + i, bb[q] + j, v)
     return bad
 
 
