@@ -258,9 +258,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         contacts from the causal model (meta contacts_variant): the centred model and contact
         states from elsewhere (labels) are on time, and holding their first frame to the one
         before holds the foot where it was in the air (a run with true contacts: PA-MPJPE
-        45.8 -> 49.9 mm, skate 1.8 -> 3.2 mm/frame)."""
+        45.8 -> 49.9 mm, skate 1.8 -> 3.2 mm/frame). With a lag (`--quality replay`) the
+        centred model's too: its short stances still start late on a dash, and the frame before
+        is not shown yet (3 runs per type, 200 frames, replay dash skate novel / test 17.8 / 16.1
+        -> 10.1 / 14.1 mm/frame, pooled 1.63 / 1.27 -> 1.52 / 1.19, PA-MPJPE and foot height
+        unchanged)."""
         rows = self.rows
-        causal = np.array([r.frame.meta.get("contacts_variant") == "causal" for r in rows])
+        causal = np.array([r.frame.meta.get("contacts_variant") == "causal" or
+                           (self.lag > 0 and r.frame.meta.get("contacts_variant") == "centred") for r in rows])
         # Live, only where the frame has 3D keypoints: from 2D alone the body's depth wanders
         # from frame to frame, and a foot held to the shown frame before pins it there (real take,
         # OpenPose JSON, live PA-MPJPE none / K 156.1 / 150.7 mm so, 178.0 / 192.4 with the onset

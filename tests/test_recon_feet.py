@@ -219,3 +219,21 @@ def test_lock_onset_plants_a_dash():
     on = _score(obs, E.run_recon(obs, clean[0], clean[1], states))
     assert on["skate"] < 0.75 * off["skate"], (off, on)
 
+
+
+def test_replay_holds_a_dash_from_the_onset():
+    """`--quality replay` on a dash (the novel split's first, the centred model's contacts): its
+    short stances still start a frame late, and with the look-ahead the frame before is not
+    shown yet, so the onset hold applies to the centred model's contacts there too and lowers
+    the skate (23.0 -> 9.8 mm/frame on these 120 frames; the test split's dash 15.6 -> 14.9)."""
+    from planted.nodes.recon import QUALITY
+    from planted.offline import mocap, synth
+    need(mocap.MOCAP_ROOT)
+    clip = sorted((c for c in synth.split_lists()["novel"] if c.content == "dash"), key=lambda c: c.key)[0]
+    obs = E.make_obs(clip, 0, 120)
+    clean = E.run_cleanup(obs)
+    centred = E.run_contacts(obs, clean[0], clean[1], "centred")
+    replay = QUALITY["replay"]["recon"]
+    off = _score(obs, E.run_recon(obs, clean[0], clean[1], centred, variant="centred", lock_onset=False, **replay))
+    on = _score(obs, E.run_recon(obs, clean[0], clean[1], centred, variant="centred", **replay))
+    assert on["skate"] < 0.6 * off["skate"] and on["pa"] < off["pa"] + 0.001, (off, on)
