@@ -79,25 +79,6 @@ def fit_plane(pts: np.ndarray, prior_n: np.ndarray, min_spread_m: float = 0.15,
     return n, d
 
 
-# Median height of a BODY_25 foot point (big toe, heel: on the foot's surface) in contact,
-# measured on the mocap (10-90 %: 0.5-3.2 cm): the floor lies this far below them.
-FOOT_HEIGHT_M = 0.02
-
-
-def floor_depth_ratios(plane: tuple[np.ndarray, float], uv_px: np.ndarray, obs_cam_m: np.ndarray,
-                       cam: tuple) -> np.ndarray:
-    """(P,) how much further the floor puts each point than its 3D observation says: the depth
-    where the ray through its detection uv_px (P, 2) meets the plane FOOT_HEIGHT_M above the
-    floor, over the observation's depth obs_cam_m (P, 3). NaN where the ray misses the floor."""
-    n, d = plane
-    fx, fy, cx, cy = cam
-    rays = np.c_[(uv_px[:, 0] - cx) / fx, (uv_px[:, 1] - cy) / fy, np.ones(len(uv_px))]   # z = 1
-    down = rays @ n                                       # < 0: the ray goes below the horizon
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.where(down < -1e-3, -(d - FOOT_HEIGHT_M) / down, np.nan)
-        return z / np.maximum(obs_cam_m[:, 2], 1e-3)
-
-
 class FootLift:
     """A vertical offset of the output that puts the feet in contact on the fitted floor.
 

@@ -408,8 +408,8 @@ def _pose1_term(x: np.ndarray, pb: Problem) -> Term:
     root = np.full(len(t), sk.ROOT)
     rel = (x[t, k] - x[t, root]) - (pb.pose1_m[t, k] - pb.pose1_m[t, root])
     r = rel * s
-    h = _huber(r, pb.weights.huber) * s
-    return Term(r * (h / s)[:, None], [(_base(t, k), _eye(h, len(t))), (_base(t, root), _eye(-h, len(t)))],
+    h = _huber(r, pb.weights.huber)                # IRLS scale of each row
+    return Term(r * h[:, None], [(_base(t, k), _eye(h * s, len(t))), (_base(t, root), _eye(-h * s, len(t)))],
                 key=("pose1", W) if len(frames) == W else ("pose1", W, frames.tobytes()))
 
 

@@ -65,9 +65,10 @@ _FEET_LR = np.array([[INDEX[s + n] for n in ("Heel", "BigToe", "SmallToe")] for 
 # both; on a synthetic run the first 8 came from its first stance: scale 1.15 against 1.04).
 SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 30, 0.002
 # Where a given floor puts the foot points in contact (the lift, the size). Physically about
-# _floor.FOOT_HEIGHT_M (2 cm); measured, live foot height |error| on a given floor, 0 / 1 / 2 cm: real
-# take (video K+floor; its support is the lowest still foot point's level) 28.7 / 22.4 / 18.2 mm
-# (K alone 21.7), synthetic novel split (2 per type, 150 frames) 10.0 / 11.7 / 19.4 (estimated
+# 2 cm (the median height of a BODY_25 foot point in contact on the mocap, 10-90 %: 0.5-3.2
+# cm); measured, live foot height |error| on a given floor, 0 / 1 / 2 cm: real take (video
+# K+floor; its support is the lowest still foot point's level) 28.7 / 22.4 / 18.2 mm (K alone
+# 21.7), synthetic novel split (2 per type, 150 frames) 10.0 / 11.7 / 19.4 (estimated
 # floor 13.0). 1 cm is the compromise.
 GIVEN_FOOT_M = 0.01
 GIVEN_LIFT = {"rate": 0.1, "max_step_m": 0.01}
@@ -264,15 +265,15 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         -> 10.1 / 14.1 mm/frame, pooled 1.63 / 1.27 -> 1.52 / 1.19, PA-MPJPE and foot height
         unchanged)."""
         rows = self.rows
-        causal = np.array([r.frame.meta.get("contacts_variant") == "causal" or
-                           (self.lag > 0 and r.frame.meta.get("contacts_variant") == "centred") for r in rows])
         # Live, only where the frame has 3D keypoints: from 2D alone the body's depth wanders
         # from frame to frame, and a foot held to the shown frame before pins it there (real take,
         # OpenPose JSON, live PA-MPJPE none / K 156.1 / 150.7 mm so, 178.0 / 192.4 with the onset
         # in every frame). With a lag the frame before was solved with look-ahead: replay keeps
         # it (144.0 / 139.0 against 155.1 / 144.1 without).
-        has3d = np.array([r.mask3d.any() or self.lag > 0 for r in rows])
-        start = (lock[:-1] == 0) & (lock[1:] > 0) & (causal & has3d)[1:, None]
+        late = ("causal", "centred") if self.lag > 0 else ("causal",)
+        held = np.array([r.frame.meta.get("contacts_variant") in late and (self.lag > 0 or r.mask3d.any())
+                         for r in rows])
+        start = (lock[:-1] == 0) & (lock[1:] > 0) & held[1:, None]
         if not start.any():
             return start
         fx, fy = cam[0], cam[1]
@@ -314,13 +315,15 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.last_t = frame.t_ns
         uv, conf, obs3, m3, contact, evidence, person, has_contacts = self._observe(frame)
         cam, intr = self._camera(frame)
-        if self._rel3d(frame) and m3.any():
+        rel3d = self._rel3d(frame)
+        if rel3d and m3.any():
             obs3, m3 = self._gate_3d(uv, conf, obs3, m3, cam)
         obs3_measured = obs3                     # the lengths are measured at the 3D keypoints' own size
-        if self._sized_by_floor(frame, m3):      # their shape at the floor's size: the same image
+        # A given floor sizes the body, unless the 3D keypoints are metric (OAK-D depth)
+        sized = self.floor.source == "options" and (not m3.any() or rel3d)
+        if sized:                                # their shape at the floor's size: the same image
             obs3 = np.where(m3[:, None], obs3 * self.lengths.gain, obs3)
         cam_used = cam if (frame.camera is not None or (conf > 0).any()) else None
-        rel3d = self._rel3d(frame)
         if not person and self.x is None:
             g = frame.copy()
             g.meta["recon"] = {"person": False, "status": "no person seen yet"}
@@ -353,17 +356,13 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             self.counters["solver_fallback"] += 1
             x = np.concatenate([self.x[:-1], self.x[-2:-1] if len(self.x) > 1 else self.x[-1:]])
         self.x = x
-        if person and self._sized_by_floor(frame, m3):
+        if person and sized:
             self._size_from_floor(row)
         self.counters["frames"] += 1
         e = len(self.rows) - 1 - self.lag
         if e >= 0 and not self.rows[e].emitted:
             out.append(self._emit(e, stage, intr if cam_used is not None else "none", has_contacts))
         return out
-
-    def _sized_by_floor(self, f: Frame, m3: np.ndarray) -> bool:
-        """A given floor sizes the body, unless the 3D keypoints are metric (OAK-D depth)."""
-        return self.floor.source == "options" and (not m3.any() or self._rel3d(f))
 
     def _size_from_floor(self, row: _Row) -> None:
         """A given floor fixes the body's size. From one camera the body is known only up to

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from planted.offline import eval_recon as E
-from planted.nodes._floor import LEAN_PER_MPS, floor_depth_ratios, plane_from_pitch, upright
+from planted.nodes._floor import LEAN_PER_MPS, upright
 from tests.conftest import need
 
 
@@ -63,21 +63,6 @@ def test_upright_removes_a_runners_lean():
     assert angle(upright(up, v), vertical) < 1.0
     assert np.allclose(upright(up, np.zeros(3)), up) and np.allclose(upright(up, None), up)
     assert 0.03 < LEAN_PER_MPS < 0.1
-
-
-def test_floor_depth_ratio_recovers_a_depth_error():
-    """Points on a floor seen through a camera; their 3D observations 10 % too near: the ray
-    through each detection meets the floor at the true depth."""
-    cam = (800.0, 800.0, 640.0, 360.0)
-    n, d = plane_from_pitch(1.5, 15.0)
-    rng = np.random.default_rng(0)
-    a = np.cross(n, [1.0, 0, 0])
-    a /= np.linalg.norm(a)
-    b = np.cross(n, a)
-    p = (-(d - 0.02) * n + rng.uniform(-1, 1, (20, 1)) * b + rng.uniform(2, 5, (20, 1)) * a * np.sign(a[2]))
-    uv = np.c_[p[:, 0] / p[:, 2] * cam[0] + cam[2], p[:, 1] / p[:, 2] * cam[1] + cam[3]]
-    r = floor_depth_ratios((n, d), uv, 0.9 * p, cam)
-    assert np.allclose(r, 1 / 0.9, atol=1e-6)
 
 
 def test_floor_under_a_run(run_scores):
