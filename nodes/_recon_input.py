@@ -114,11 +114,11 @@ class InputMixin:
             swap = np.median(np.r_[np.linalg.norm(proj[l] - uv[r], axis=1), np.linalg.norm(proj[r] - uv[l], axis=1)])
             if kept > share * height_px and swap < 0.5 * kept:
                 # read mirrored (facing the other way): labels swapped back, depth about the root reflected
-                both_sides = np.r_[left, right]
-                obs3[both_sides] = obs3[np.r_[right, left]]
+                both_sides, mirrored = np.r_[left, right], np.r_[right, left]
+                obs3[both_sides] = obs3[mirrored]
                 obs3[both_sides, 2] = 2 * obs3[sk.ROOT, 2] - obs3[both_sides, 2]
-                out[np.r_[left, right]] = m3[np.r_[right, left]]
-                proj[np.r_[left, right]] = proj[np.r_[right, left]]
+                out[both_sides] = m3[mirrored]
+                proj[both_sides] = proj[mirrored]
                 self.counters["limb_3d_swapped"] += 1
         err = np.linalg.norm(proj - uv, axis=1)
         for limb in _LIMBS_3D:

@@ -32,7 +32,7 @@ def observed_distances(pos_m: np.ndarray) -> np.ndarray:
 class Lengths:
     """Per-person bone lengths (J,) from the 3D keypoints' BODY_25 distances, then slow
     refinement. `value` is what was measured times `gain`: the body's size found from a given
-    floor (ReconNode._scale_from_floor; 1 without one): the 3D keypoints give the body's
+    floor (ReconNode._size_from_floor; 1 without one): the 3D keypoints give the body's
     proportions, the floor its size (BlazePose's bodies are ~8 % small on the real take)."""
 
     def __init__(self, shape_s: float, refine_s: float, scale: float = 1.0):
@@ -43,8 +43,8 @@ class Lengths:
 
     @property
     def value(self) -> np.ndarray:
-        """(J,) bone lengths, m."""
-        return self.measured * self.gain
+        """(J,) bone lengths, m (read several times per solver step: no new array without a floor's gain)."""
+        return self.measured if self.gain == 1.0 else self.measured * self.gain
 
     def reset(self):
         self.measured = self.default.copy()
