@@ -91,12 +91,13 @@ class Plan:
 class _Track:
     """Per input topic: the producer's epoch, the last frame index seen, and the last
     message sequence number of that producer incarnation (seq_epoch)."""
-    __slots__ = ("epoch", "last", "restarted", "eos", "seq", "seq_epoch", "resync")
+    __slots__ = ("epoch", "last", "restarted", "eos", "seq", "seq_epoch", "resync", "dup_epoch")
 
     def __init__(self, last: int = -1, epoch: int | None = 0, resync: int | None = None):
         self.epoch, self.last, self.restarted, self.eos = epoch, last, epoch is None, False
         self.seq, self.seq_epoch = -1, None
         self.resync = resync      # restarted, fast flow: the producer epoch whose re-send we wait for
+        self.dup_epoch = None     # the producer epoch whose duplicates arrived last
 
 
 class NodeRunner:
@@ -501,17 +502,23 @@ class NodeRunner:
             tr.restarted = True
             if f.frame <= tr.last:
                 self.stats.dups += 1
+                tr.dup_epoch = epoch
                 return
-            if f.frame > tr.last + 1:
+            # a gap counts as lost only at the first frame of the new incarnation; after its
+            # re-computed copies (duplicates) a gap is its own doing: a frame it skipped
+            # (counted there) or one it had no output for
+            if f.frame > tr.last + 1 and tr.dup_epoch != epoch:
                 self.count_lost(topic, f.frame - tr.last - 1)
             tr.epoch = epoch
         if f.frame > tr.last:
             tr.last = f.frame
         if f.frame in self.skip.get(topic, ()):
-            # the frame this node raised on twice: re-sent, it would crash it again. Counted
-            # here (its consumers see no restart at this gap, so they do not count it)
+            # the frame this node raised on twice: re-sent, it would crash it again. Its
+            # consumers count a gap only at this incarnation's first frame: before it sent
+            # anything they count this one; after, or with no consumer, it is counted here
             log.warning("[%s] skipping frame %d from %s: the node raised on it twice", self.name, f.frame, topic)
-            self.count_lost(topic, 1)
+            if self.stats.frames_out or self.pending or not self.outlets:
+                self.count_lost(topic, 1)
             return
         self.in_hand = (topic, f.frame)
         outs = deliver(self.node, self.stats, topic, f, tr.last)

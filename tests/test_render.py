@@ -314,14 +314,15 @@ def test_render_thread_and_its_rasteriser_threads_run_niced():
     the cores to the pipeline; the caller's thread keeps its priority."""
     from planted.render.loop import RenderLoop
     before = set(os.listdir("/proc/self/task"))
+    base = _nice_of(threading.get_native_id())      # a suite run under `nice` starts above 0
     loop = RenderLoop(W, H, emit=lambda *_: None, nice=10)
     loop.start()
     try:
         assert loop.ready.wait(20) and loop.error is None
-        assert _nice_of(loop.native_id) == 10
-        assert _nice_of(threading.get_native_id()) == 0
+        assert _nice_of(loop.native_id) == max(10, base)
+        assert _nice_of(threading.get_native_id()) == base
         started = [int(t) for t in set(os.listdir("/proc/self/task")) - before]
-        assert started and all(_nice_of(t) >= 10 for t in started)   # Mesa's disk-cache thread: 19
+        assert started and all(_nice_of(t) >= max(10, base) for t in started)   # Mesa's disk-cache thread: 19
     finally:
         loop.stop()
 

@@ -159,9 +159,13 @@ def test_setup_failure_names_the_node(tmp_path):
         run_graph(g, mode="processes", fast=True)
 
 
-def test_node_exception_restarts_thread_and_loss_is_counted(tmp_path):
+@pytest.mark.parametrize("sleep_s", [0.0, 0.002])
+def test_node_exception_restarts_thread_and_loss_is_counted(tmp_path, sleep_s):
+    """sleep_s: a slow source, so the node's outputs before frame 30 reach the sink before it
+    crashes, and the restarted node's re-computed copies of them arrive as duplicates first
+    (the skipped frame must still be counted once, by the node that skipped it)."""
     g = from_dict({"nodes": {
-        "src": {"class": SRC, "params": {"n": 200}},
+        "src": {"class": SRC, "params": {"n": 200, "sleep_s": sleep_s}},
         "c": {"class": CRASH, "inputs": ["src"], "params": {"at": 30}},
         "out": {"class": SINK, "inputs": ["c"], "params": {"path": str(tmp_path / "o.jsonl")}}}})
     r = run_graph(g, mode="threads", fast=True)
@@ -169,7 +173,8 @@ def test_node_exception_restarts_thread_and_loss_is_counted(tmp_path):
     # the first restart retries frame 30 (it is re-sent); raising on it again, the node skips it
     assert r.exit_code == EXIT_LOST and r.nodes["c"]["restarts"] == 2
     assert 30 not in got and got == sorted(got)
-    assert len(got) + r.total("lost") == 200 and r.nodes["c"]["lost"] == 1
+    # counted once: by c, or (when c had sent nothing since its restart) by out at the gap
+    assert len(got) + r.total("lost") == 200 and r.total("lost") == 1, r.table()
     assert sum("boom at 30" in e for e in r.events) == 2
 
 
