@@ -401,9 +401,8 @@ class Supervisor:
             if total != moved:
                 moved, moved_at = total, now
             elif self.fast and now - moved_at > STALL_S:
-                waiting = [w.name for w in self.workers.values() if w.state not in ("done", "finished")]
                 raise NodeFailed(f"no frame moved for {STALL_S:.0f} s (a bug in the runtime or a node); "
-                                 f"not finished: {', '.join(waiting)}")
+                                 f"not finished: {self._stall_report(now)}")
             if every and now >= next_stats:
                 next_stats = now + every
                 self.on_stats(format_table(self.snapshot()))
@@ -412,6 +411,19 @@ class Supervisor:
     def snapshot(self) -> dict:
         return {n: dict(merge(w.merged, w.stats or {}), restarts=w.restarts)
                 for n, w in self.workers.items()}
+
+    def _stall_report(self, now: float) -> str:
+        """Each unfinished node's state and counts: what a stall's one line must say to be
+        diagnosed from a CI log alone."""
+        out = []
+        for w in self.workers.values():
+            if w.state in ("done", "finished"):
+                continue
+            st = w.stats or {}
+            counts = " ".join(f"{k} {st.get(k, 0)}" for k in ("in", "out", "msgs_in", "rejects", "dups", "lost"))
+            out.append(f"{w.name} ({w.state}, epoch {w.epoch}, restarts {w.restarts}, {counts}, "
+                       f"last_in {st.get('last_in', {})}, heartbeat {now - w.last_hb:.1f} s ago)")
+        return "; ".join(out)
 
     def check(self, w: Worker, now: float) -> None:
         if w.state == "waiting":

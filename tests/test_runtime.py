@@ -243,3 +243,16 @@ def test_slow_sink_keeps_its_heartbeat_through_a_batch(tmp_path):
     r = run_graph(g, mode="processes", fast=True)
     assert r.exit_code == EXIT_OK and r.nodes["out1"]["restarts"] == 0, r.table()
     assert len(lines(tmp_path / "out1.jsonl")) == 80
+
+
+def test_a_stall_names_each_waiting_node_with_its_counts(tmp_path, monkeypatch):
+    """Fast flow: nothing moving for STALL_S fails the run with one line that says, per
+    unfinished node, its state and counts (a stall on CI must be diagnosable from the log)."""
+    import planted.stream.supervisor as sup
+    monkeypatch.setattr(sup, "STALL_S", 0.5)
+    g = from_dict({"nodes": {
+        "src": {"class": SRC, "params": {"n": 2, "sleep_s": 1.5}},
+        "out": {"class": SINK, "inputs": ["src"], "params": {"path": str(tmp_path / "o.jsonl")}}}})
+    with pytest.raises(NodeFailed, match=r"no frame moved .* not finished: src \(running, epoch 0, "
+                                         r"restarts 0, in 0 out 0 .*; out \(running, .*in 0 out 0"):
+        run_graph(g, mode="threads", fast=True)
