@@ -239,7 +239,9 @@ def test_slow_sink_keeps_its_heartbeat_through_a_batch(tmp_path):
     """Fast flow hands a node up to MAX_BATCH frames in one message; a slow process() (a
     lossless video sink on a loaded box) must still heartbeat between them, or the supervisor
     kills it as hung (the sports2d demo exited 4 that way)."""
-    g = replay_graph(tmp_path, n=80, sink_params={"delay_s": 0.02}, runtime={"heartbeat_timeout_s": 0.6})
+    # a full batch takes 64 x 40 ms = 2.6 s, twice the timeout; the timeout itself leaves a
+    # loaded box 1 s of slack over the 0.2 s heartbeat (0.6 s failed once under load 8)
+    g = replay_graph(tmp_path, n=80, sink_params={"delay_s": 0.04}, runtime={"heartbeat_timeout_s": 1.2})
     r = run_graph(g, mode="processes", fast=True)
     assert r.exit_code == EXIT_OK and r.nodes["out1"]["restarts"] == 0, r.table()
     assert len(lines(tmp_path / "out1.jsonl")) == 80
