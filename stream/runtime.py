@@ -119,6 +119,7 @@ class NodeRunner:
         self.track = {t: (_Track(last_in[t], None, resync.get(t)) if t in last_in else _Track(resync=resync.get(t)))
                       for t in self.spec.inputs}
         self.eos_last = -1
+        self.received: set = set()       # control kinds received and not yet waited for
         self.key = bytes.fromhex(plan.key)
         self.seq = 0                     # number of the last message this incarnation sent
         self.sent: deque = deque()       # fast flow: (last frame index, seq, parts, bytes) not yet acknowledged
@@ -159,6 +160,7 @@ class NodeRunner:
 
     def control(self, msg: dict) -> str:
         t = msg["t"]
+        self.received.add(t)
         if t == C.STOP:
             raise Stopped("stop")
         if t == C.ACK:
@@ -228,11 +230,14 @@ class NodeRunner:
             self.stats.resend_evicted += 1
 
     def wait_for(self, kind: str) -> None:
-        while True:
+        """Until the supervisor sends `kind`. Its heartbeat tick reads the control link too:
+        what it took is in `received` (a START taken there was lost, and the node waited
+        forever while its heartbeats said it was running: the CI stall)."""
+        while kind not in self.received:
             if self.ctl.poll(int(HEARTBEAT_S * 1000), zmq.POLLIN):
-                if self.control(C.unpack(self.ctl.recv())) == kind:
-                    return
+                self.control(C.unpack(self.ctl.recv()))
             self.tick(force=True)
+        self.received.discard(kind)
 
     # the run -----------------------------------------------------------------------
     def run(self) -> int:

@@ -258,3 +258,40 @@ def test_a_stall_names_each_waiting_node_with_its_counts(tmp_path, monkeypatch):
     with pytest.raises(NodeFailed, match=r"no frame moved .* not finished: src \(running, epoch 0, "
                                          r"restarts 0, in 0 out 0 .*; out \(running, .*in 0 out 0"):
         run_graph(g, mode="threads", fast=True)
+
+
+def test_a_start_read_by_the_heartbeat_tick_still_starts_the_node():
+    """The node's heartbeat tick drains the control link; a START it read while the node
+    waited for it must still start the node (it was dropped: the node heartbeat on, never
+    started, and a CI run stalled with its inbox full)."""
+    import threading
+    import zmq
+    from planted.stream import control as C
+    from planted.stream.graphs import NodeSpec
+    from planted.stream.runtime import NodeRunner, Plan
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    router.bind("inproc://start-race-ctl")
+    spec = NodeSpec("out", SINK, {"path": "unused"}, ["src"])
+    runner = NodeRunner(Plan(spec=spec.to_dict(), inbox=None, consumers=[], ctl="inproc://start-race-ctl",
+                             fast=True, hwm=10), ctx)
+    runner.ctl = ctx.socket(zmq.DEALER)
+    runner.ctl.identity = C.identity("out", 0)
+    runner.ctl.connect("inproc://start-race-ctl")
+    try:
+        runner.send_ctl(C.HELLO, pid=0)
+        ident, _ = router.recv_multipart()
+        router.send_multipart([ident, C.pack(C.START)])
+        assert runner.ctl.poll(2000, zmq.POLLIN)
+        runner.tick(force=True)                      # the heartbeat reads the START first
+        started = threading.Event()
+        t = threading.Thread(target=lambda: (runner.wait_for(C.START), started.set()), daemon=True)
+        t.start()
+        assert started.wait(2.0), "the START read by the tick was lost"
+    finally:
+        if not started.is_set():                      # release the waiting thread
+            router.send_multipart([ident, C.pack(C.STOP)])
+            t.join(2.0)
+        runner.ctl.close(0)
+        router.close(0)
+        ctx.term()
