@@ -96,21 +96,23 @@ def test_host_pipeline_fed_by_replay_video(tmp_path, pose):
     q = replay.out.createOutputQueue(maxSize=32, blocking=True)
     src = OakdSource(estimator=pose, hfov_deg=60)
     host = OakdHost(src)
-    frames = []
+    frames, ended = [], "12 frames read"
     p.start()
     try:
         while len(frames) < 12:
             try:
-                msg = q.get(timedelta(seconds=5))
-            except dai.MessageQueue.QueueException:     # the replay ended and closed the queue
+                msg = q.get(timedelta(seconds=20))         # a loaded CI box: generous
+            except dai.MessageQueue.QueueException as e:   # the replay ended and closed the queue
+                ended = f"queue closed: {e}"
                 break
             if msg is None:
+                ended = "no message within 20 s"
                 break
             frames.append(host.process(len(frames), len(frames) * 41_666_667, msg))
     finally:
         p.stop()
         p.wait()                                           # deps-notes sec. 2: never drop it running
-    assert len(frames) >= 10
+    assert len(frames) >= 10, f"{len(frames)} frames of 40, then {ended}"
     f = decode(encode(frames[-1]), "replay")
     assert f.camera.width == 640 and f.camera.fx == pytest.approx(320 / np.tan(np.radians(30)))
     assert f.meta["person"] and f.meta["depth_points"] == 0           # no depth: BlazePose 3D
