@@ -62,6 +62,7 @@ PEN_JOINTS = np.array(sorted(set(FOOT) | {INDEX["LSmallToe"], INDEX["RSmallToe"]
 TIE_GATE_M = 0.08              # the root-foot tie only where the 3D foot agrees with the window's
 _BONE_CHILD = sk.BONES
 _BONE_PARENT = sk.PARENTS[sk.BONES]
+_PAIRS = np.ascontiguousarray(sk.branch_pairs(sk.DEFAULT_LENGTHS_M)[0], np.int64)
 _I3 = np.eye(3)
 
 
@@ -605,12 +606,123 @@ def _hessian_entries(tm: Term, n: int):
 def normal_equations(x: np.ndarray, pb: Problem, stage: int):
     """J^T J in lower banded form (BAND + 1, n), J^T r (n,), and the cost 0.5 |r|^2.
 
-    Compiled (nodes/_assembly.py: one kernel call per term, the same sums in the same order
-    as `normal_equations_numpy`, so the same values; the band comes column-major, a
-    transposed view, which LAPACK reads without a copy). COMPILED False (PLANTED_COMPILED=0
-    in the environment): the numpy assembly."""
+    Compiled (nodes/_assembly.py), the same values as `normal_equations_numpy` (the same sums
+    in the same order); the band comes column-major, a transposed view, which LAPACK reads
+    without a copy. While `terms` and its helpers are the declarations the compiled terms
+    were written from (`_assembly.TERMS_FINGERPRINT`), the terms are built and assembled in
+    one kernel call (`_assembly.standard_terms`); else `terms` builds them and each is
+    assembled by one kernel call (`normal_equations_terms`). COMPILED False
+    (PLANTED_COMPILED=0 in the environment): the numpy assembly."""
     if not COMPILED:
         return normal_equations_numpy(x, pb, stage)
+    if standard_terms_current():
+        out = _normal_equations_standard(x, pb, stage)
+        if out is not None:
+            return out
+    return normal_equations_terms(x, pb, stage)
+
+
+# What the compiled standard terms were written from: these functions' code (docstrings and
+# comments aside). A change to any of them means _assembly.standard_terms no longer builds
+# what they declare: Terms are built in numpy again until it follows (tests/test_assembly.py
+# fails meanwhile, saying so).
+TERM_DECLARATIONS = ("terms", "_contact_terms", "_pose1_term", "_torso_term", "_dist_term", "_proj",
+                     "_huber", "_eye", "_base", "_window", "_length_consts")
+_CHECKED: list = [None, False]                  # [the declarations checked, they match]
+
+
+def terms_fingerprint() -> str:
+    """A hash of the code of TERM_DECLARATIONS (the AST, without docstrings)."""
+    import ast
+    import hashlib
+    import inspect
+    import textwrap
+    parts = []
+    for name in TERM_DECLARATIONS:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(globals()[name])))
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if (isinstance(node, (ast.FunctionDef, ast.ClassDef)) and body and isinstance(body[0], ast.Expr)
+                    and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+        parts.append(ast.dump(tree))
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
+
+
+def standard_terms_current() -> bool:
+    """Whether `_assembly.standard_terms` builds what the term declarations declare now."""
+    fns = tuple(globals()[n] for n in TERM_DECLARATIONS)
+    if _CHECKED[0] != fns:
+        try:
+            ok = terms_fingerprint() == _asm.TERMS_FINGERPRINT
+        except (OSError, TypeError, SyntaxError):     # no source (a replaced function)
+            ok = False
+        _CHECKED[:] = [fns, ok]
+    return _CHECKED[1]
+
+
+_WEIGHT_VECTORS: dict = {}
+_NO_IDX = np.zeros(0, np.int64)
+
+
+def _weights_vector(w: Weights) -> np.ndarray:
+    """The weights `_assembly.standard_terms` reads, in its order (cached per Weights)."""
+    v = _WEIGHT_VECTORS.get(w)
+    if v is None:
+        if len(_WEIGHT_VECTORS) > 64:
+            _WEIGHT_VECTORS.clear()
+        v = _WEIGHT_VECTORS[w] = np.array([
+            w.sigma_2d_m, w.sigma_3d_m, w.sigma_root_m, w.sigma_bone_m, w.sigma_acc_m, w.sigma_vel_m,
+            w.sigma_hold_m, w.sigma_emit_m, w.sigma_emit_foot_m, w.sigma_zv_m, w.w_zv, w.sigma_tie_m,
+            w.sigma_floor_m, w.sigma_pen_m, w.sigma_bend, w.sigma_trunk_2d_m, w.sigma_pelvis_m,
+            w.sigma_pose1_m, w.huber, TIE_GATE_M], np.float64)
+    return v
+
+
+_HIPS = np.array([INDEX["LHip"], INDEX["RHip"]])
+
+
+def _normal_equations_standard(x: np.ndarray, pb: Problem, stage: int):
+    """`normal_equations_terms` with the terms built in the kernel; None when a constant
+    term's J^T J is not cached yet (the caller builds it the other way once)."""
+    W, w = pb.W, pb.weights
+    n = W * NV
+    band = min(BAND, n - 1)
+    ld = band + 1
+    const = ([("acc", W, 1.0 / w.sigma_acc_m, n)] if W >= 3 else []) + ([("vel", W, 1.0 / w.sigma_vel_m, n)]
+                                                                        if W >= 2 else [])
+    if any(k not in _CONST_CACHE for k in const):
+        return None
+    c64 = np.ascontiguousarray
+    x = c64(x, np.float64)
+    n_, d_ = np.asarray(pb.plane[0], np.float64), float(pb.plane[1])
+    floor = c64(pb.floor, np.float64)
+    if stage >= 2 and floor.any():
+        t, f = np.nonzero(floor > 0)
+        floor_h = c64(x[t, FOOT[f]] @ n_ + d_, np.float64)
+    else:
+        floor_h = np.zeros(0)
+    pen_h = c64(x[:, PEN_JOINTS] @ n_ + d_, np.float64) if stage >= 2 and pb.penetration else np.zeros((0, 0))
+    pair_d, trunk_d = _length_consts(pb.lengths_m)
+    ab, g = np.zeros(ld * n), np.zeros(n)
+    cost, bad = _asm.standard_terms(
+        x, stage, pb.cam is not None, np.asarray(pb.cam if pb.cam is not None else (0.0,) * 4, np.float64),
+        c64(pb.uv_px, np.float64), c64(pb.conf2d, np.float64), c64(pb.zref_m, np.float64),
+        c64(pb.obs3d_m, np.float64), c64(pb.mask3d, bool), bool(pb.rel3d),
+        c64(pb.lengths_m, np.float64), pair_d, _PAIRS, _BONE_CHILD, _BONE_PARENT, trunk_d, _TRUNK_A, _TRUNK_B,
+        c64(pb.emit_m, np.float64), c64(pb.emitted, bool), pb.emit_foot is not None,
+        c64(pb.emit_foot if pb.emit_foot is not None else np.zeros((W, 4)), np.float64),
+        c64(pb.zv, np.float64), floor, floor_h, n_, pen_h, PEN_JOINTS, bool(pb.zv_image),
+        c64(pb.pose1_m if pb.pose1_m is not None else np.zeros((0, J, 3)), np.float64), pb.pose1_m is not None,
+        FOOT, _ROD, sk.TORSO, _HIPS, _POSE1_JOINTS, sk.ROOT, _weights_vector(w), ab, g, ld, band)
+    assert bad == 0, "term couples frames further apart than the band"
+    idx, val = _const_entries(const, n, ld)
+    ab[idx] += val
+    return ab.reshape(n, ld).T, g, cost
+
+
+def normal_equations_terms(x: np.ndarray, pb: Problem, stage: int):
+    """`normal_equations` of the Terms `terms` builds (numpy), each assembled by one kernel call."""
     n = pb.W * NV
     band = min(BAND, n - 1)
     ld = band + 1
