@@ -24,6 +24,23 @@ _LIMBS_3D = tuple(np.array([INDEX[side + j] for j in joints]) for side in "LR" f
 _LIMB_PAIRS = ((_LIMBS_3D[0], _LIMBS_3D[2]), (_LIMBS_3D[1], _LIMBS_3D[3]))     # (left, right) legs, arms
 
 
+
+def _dist_px(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a - b| per row of (N, 2): np.linalg.norm(a - b, axis=1), the same sums (x^2 + y^2)."""
+    d = a - b
+    return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+
+
+def _median(v: np.ndarray) -> float:
+    """np.median of a short 1D array, the same value (the middle one, or the mean of the
+    two middle ones as (a + b) / 2), without np.median's overhead (~10 us a call)."""
+    s = np.sort(v)
+    n = len(s)
+    if n == 0 or np.isnan(s[-1]):
+        return np.nan
+    h = n // 2
+    return s[h] if n % 2 else (s[h - 1] + s[h]) / 2
+
 class InputMixin:
     """Methods of ReconNode (nodes/recon.py) that read its input."""
 
@@ -102,7 +119,9 @@ class InputMixin:
             return obs3, m3
         fx, fy, cx, cy = cam
         z = np.maximum(obs3[:, 2], 0.05)
-        proj = np.c_[fx * obs3[:, 0] / z + cx, fy * obs3[:, 1] / z + cy]          # (J, 2) px
+        proj = np.empty((len(obs3), 2))                                      # (J, 2) px
+        proj[:, 0] = fx * obs3[:, 0] / z + cx
+        proj[:, 1] = fy * obs3[:, 1] / z + cy
         height_px = np.ptp(uv[conf > 0, 1])
         obs3, out = obs3.copy(), m3.copy()
         for left, right in _LIMB_PAIRS:
@@ -110,8 +129,8 @@ class InputMixin:
             if ok.sum() < 2:
                 continue
             l, r = left[ok], right[ok]
-            kept = np.median(np.r_[np.linalg.norm(proj[l] - uv[l], axis=1), np.linalg.norm(proj[r] - uv[r], axis=1)])
-            swap = np.median(np.r_[np.linalg.norm(proj[l] - uv[r], axis=1), np.linalg.norm(proj[r] - uv[l], axis=1)])
+            kept = _median(_dist_px(proj[np.r_[l, r]], uv[np.r_[l, r]]))
+            swap = _median(_dist_px(proj[np.r_[l, r]], uv[np.r_[r, l]]))
             if kept > share * height_px and swap < 0.5 * kept:
                 # read mirrored (facing the other way): labels swapped back, depth about the root reflected
                 both_sides, mirrored = np.r_[left, right], np.r_[right, left]
@@ -120,10 +139,10 @@ class InputMixin:
                 out[both_sides] = m3[mirrored]
                 proj[both_sides] = proj[mirrored]
                 self.counters["limb_3d_swapped"] += 1
-        err = np.linalg.norm(proj - uv, axis=1)
+        err = _dist_px(proj, uv)
         for limb in _LIMBS_3D:
             both = seen[limb] & out[limb]
-            if both.any() and np.median(err[limb[both]]) > share * height_px:
+            if both.any() and _median(err[limb[both]]) > share * height_px:
                 out[limb] = False
                 self.counters["limb_3d_gated"] += 1
         return obs3, out

@@ -451,8 +451,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         x, _ = S.solve(self.x, pb, 1, self.iterations, project=self._project)
         return x, 1
 
-    def _project_rows(self, start: int):
-        return lambda x: self._project(x, start)
+    def _project_rows(self, start: int, held: int = 2):
+        """The projection of the sub-window rows[start:]. Its first `held` frames are the
+        solver's held ones (free_from), which it puts back after projecting: they are left
+        as they are (retract works frame by frame, so the others get the same values)."""
+        def project(x: np.ndarray) -> np.ndarray:
+            x[held:] = self._project(x[held:], start + held)
+            return x
+        return project
 
     def _emit(self, e: int, stage: int, intr: str, has_contacts: bool) -> Frame:
         row = self.rows[e]
