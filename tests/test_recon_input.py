@@ -54,3 +54,15 @@ def test_a_limb_whose_3d_is_far_from_its_2d_is_dropped():
     obs, m3 = node._gate_3d(uv, conf, bad, seen, CAM)
     assert not m3[arm].any() and m3[seen & ~np.isin(np.arange(sk.J), arm)].all()
     assert node.counters["limb_3d_gated"] == 1
+
+
+def test_the_limb_gates_median_and_distances_are_numpys():
+    from planted.nodes._recon_input import _dist_px, _median
+    rng = np.random.default_rng(0)
+    for n in range(1, 14):
+        for _ in range(50):
+            v = rng.normal(size=n) * np.exp(rng.normal(size=n) * 3)
+            assert _median(v) == np.median(v)
+            a, b = rng.normal(size=(n, 2)) * 300, rng.normal(size=(n, 2)) * 300
+            assert np.array_equal(_dist_px(a, b), np.linalg.norm(a - b, axis=1))
+    assert np.isnan(_median(np.array([1.0, np.nan, 2.0])))
