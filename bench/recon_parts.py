@@ -8,7 +8,8 @@ noisy pose with 2D and root-relative 3D on the 25 BODY_25 joints and every foot 
 locked. Printed: terms, normal equations, the banded Cholesky solve, the retraction and IK,
 and the torso's own bending term; the baselines in the same run: the banded Cholesky of the
 25-joint layout (75 unknowns per frame, band 150) on a matrix of the same kind, and the
-numpy versions of the compiled parts (nodes/_assembly.py, kinematics/_retract.py, _ik.py).
+numpy versions of the compiled parts (nodes/_assembly.py, kinematics/_retract.py, _ik.py), and
+the terms built in numpy with the compiled assembly (`normal_equations_terms`).
 """
 from __future__ import annotations
 
@@ -57,7 +58,8 @@ def main(argv=None) -> int:
     tm = S._torso_term(x, pb)
     index = S._hessian_index(tm, W * S.NV)          # cached by the solver's assembly plan
     rows = [("terms (all)", best_us(lambda: S.terms(x, pb, 2))),
-            ("normal equations (all terms; compiled assembly)", best_us(lambda: S.normal_equations(x, pb, 2))),
+            ("normal equations (all terms; built and assembled compiled)", best_us(lambda: S.normal_equations(x, pb, 2))),
+            ("  baseline: terms in numpy, compiled assembly", best_us(lambda: S.normal_equations_terms(x, pb, 2))),
             ("  baseline: the numpy assembly", best_us(lambda: S.normal_equations_numpy(x, pb, 2))),
             ("  of which the torso bending term", best_us(lambda: S._torso_term(x, pb))
              + best_us(lambda: S._pair_values(tm, index))),
