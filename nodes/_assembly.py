@@ -204,7 +204,11 @@ def _pairwise(a):
 @nb.njit(nogil=True, cache=True)
 def _half_sumsq(r):
     """0.5 * np.sum(r * r) of rows r (N, m)."""
-    return 0.5 * _pairwise((r * r).ravel())
+    sq = np.empty(r.shape[0] * r.shape[1])
+    for q in range(r.shape[0]):
+        for i in range(r.shape[1]):
+            sq[q * r.shape[1] + i] = r[q, i] * r[q, i]
+    return 0.5 * _pairwise(sq)
 
 
 @nb.njit(nogil=True, cache=True, inline="always")
@@ -235,16 +239,22 @@ def _scale_rows(r, h):
 
 
 @nb.njit(nogil=True, cache=True)
-def _add_term(ab, g, ld, band, r, b0, b1, b2, b3, j0, j1, j2, j3, nslots, hessian, acc):
-    """Assemble one built term (as `term`) and add its cost; acc = [cost, entries outside the band]."""
+def _add_term(ab, g, ld, band, r, b0, b1, b2, b3, j0, j1, j2, j3, acc):
+    """Assemble one built term of up to four slots (the unused ones empty; as `term`) and add
+    its cost; acc = [cost, entries outside the band]. The slot count and every flag are
+    runtime values here: a literal argument would compile a helper once per value."""
+    nslots = (b0.shape[0] > 0) + (b1.shape[0] > 0) + (b2.shape[0] > 0) + (b3.shape[0] > 0)
     acc[0] += _half_sumsq(r)
-    acc[1] += term(ab, g, ld, band, r, nslots, b0, b1, b2, b3, j0, j1, j2, j3, hessian)
+    acc[1] += term(ab, g, ld, band, r, nslots, b0, b1, b2, b3, j0, j1, j2, j3, True)
 
 
 @nb.njit(nogil=True, cache=True)
 def _scalar_jac(s):
     """A scalar slot (N,) as the (N, 1, 1) Jacobian `term` takes."""
-    return s.copy().reshape(-1, 1, 1)
+    out = np.empty((s.shape[0], 1, 1))
+    for q in range(s.shape[0]):
+        out[q, 0, 0] = s[q]
+    return out
 
 
 @nb.njit(nogil=True, cache=True)
@@ -264,7 +274,7 @@ def _dist(ab, g, ld, band, x, t, a, b, target, sigma, acc, J):
         jb[q, 0, 0], jb[q, 0, 1], jb[q, 0, 2] = -ja[q, 0, 0], -ja[q, 0, 1], -ja[q, 0, 2]
     e = np.zeros(0, np.int64)
     ej = np.zeros((0, 1, 1))
-    _add_term(ab, g, ld, band, r, (t * J + a) * 3, (t * J + b) * 3, e, e, ja, jb, ej, ej, 2, True, acc)
+    _add_term(ab, g, ld, band, r, (t * J + a) * 3, (t * J + b) * 3, e, e, ja, jb, ej, ej, acc)
 
 
 @nb.njit(nogil=True, cache=True)
@@ -280,16 +290,31 @@ def _proj_rows(x, t, k, xy, jac):
 
 
 @nb.njit(nogil=True, cache=True)
-def _scalar_term(ab, g, ld, band, r, bases, coefs, nslots, hessian, acc):
-    """A term of scalar slots: bases (S, N), coefs (S, N), rows r (N, 3)."""
+def _scalar_slots(bases, coefs):
+    """Scalar slots: bases (S, N), coefs (S, N) -> the four (base, Jacobian) pairs `term` takes."""
     e = np.zeros(0, np.int64)
     ej = np.zeros((0, 1, 1))
-    b = [e, e, e, e]
-    j = [ej, ej, ej, ej]
-    for s in range(nslots):
-        b[s] = bases[s].copy()
-        j[s] = _scalar_jac(coefs[s])
-    _add_term(ab, g, ld, band, r, b[0], b[1], b[2], b[3], j[0], j[1], j[2], j[3], nslots, hessian, acc)
+    n = bases.shape[0]
+    b0, j0 = bases[0].copy(), _scalar_jac(coefs[0])
+    b1, j1 = (bases[1].copy(), _scalar_jac(coefs[1])) if n > 1 else (e, ej)
+    b2, j2 = (bases[2].copy(), _scalar_jac(coefs[2])) if n > 2 else (e, ej)
+    b3, j3 = (bases[3].copy(), _scalar_jac(coefs[3])) if n > 3 else (e, ej)
+    return b0, b1, b2, b3, j0, j1, j2, j3
+
+
+@nb.njit(nogil=True, cache=True)
+def _scalar_term(ab, g, ld, band, r, bases, coefs, acc):
+    """A term of scalar slots: bases (S, N), coefs (S, N), rows r (N, 3)."""
+    b0, b1, b2, b3, j0, j1, j2, j3 = _scalar_slots(bases, coefs)
+    _add_term(ab, g, ld, band, r, b0, b1, b2, b3, j0, j1, j2, j3, acc)
+
+
+@nb.njit(nogil=True, cache=True)
+def _scalar_grad(ab, g, ld, band, r, bases, coefs, acc):
+    """`_scalar_term` of a constant term: its gradient and cost only (its J^T J is cached)."""
+    b0, b1, b2, b3, j0, j1, j2, j3 = _scalar_slots(bases, coefs)
+    acc[0] += _half_sumsq(r)
+    term(ab, g, ld, band, r, bases.shape[0], b0, b1, b2, b3, j0, j1, j2, j3, False)
 
 
 @nb.njit(nogil=True, cache=True)
@@ -328,8 +353,7 @@ def _contact_terms(ab, g, ld, band, x, zref, obs3d, mask3d, any3d, zv, floor, fl
                     for c in range(3):
                         ja[q, i, c] = ja[q, i, c] * s[q]
                         jb[q, i, c] = -jb[q, i, c] * s[q]
-            _add_term(ab, g, ld, band, r, (tt * J + kk) * 3, ((tt - 1) * J + kk) * 3, e, e, ja, jb, ej, ej,
-                      2, True, acc)
+            _add_term(ab, g, ld, band, r, (tt * J + kk) * 3, ((tt - 1) * J + kk) * 3, e, e, ja, jb, ej, ej, acc)
         else:
             r = np.empty((n, 3))
             bs, sc = np.empty((2, n), np.int64), np.empty((2, n))
@@ -339,7 +363,7 @@ def _contact_terms(ab, g, ld, band, x, zref, obs3d, mask3d, any3d, zv, floor, fl
                     r[q, i] = (x[t, k, i] - x[t - 1, k, i]) * s[q]
                 bs[0, q], bs[1, q] = (t * J + k) * 3, ((t - 1) * J + k) * 3
                 sc[0, q], sc[1, q] = s[q], -s[q]
-            _scalar_term(ab, g, ld, band, r, bs, sc, 2, True, acc)
+            _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     if stie > 0 and any3d:
         m = 0
         for q in range(n):
@@ -370,7 +394,7 @@ def _contact_terms(ab, g, ld, band, x, zref, obs3d, mask3d, any3d, zv, floor, fl
             for p in range(m):
                 sc[0, p] = s[p] * h[p]
                 sc[1, p] = -sc[0, p]
-            _scalar_term(ab, g, ld, band, r, bs, sc, 2, True, acc)
+            _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     n = 0
     for t in range(W):
         for f in range(4):
@@ -387,7 +411,7 @@ def _contact_terms(ab, g, ld, band, x, zref, obs3d, mask3d, any3d, zv, floor, fl
             for i in range(3):
                 jac[q, 0, i] = s1 * plane_n[i]
             bs[q] = (t * J + foot[f]) * 3
-        _add_term(ab, g, ld, band, r, bs, e, e, e, jac, ej, ej, ej, 1, True, acc)
+        _add_term(ab, g, ld, band, r, bs, e, e, e, jac, ej, ej, ej, acc)
     if pen_h.shape[0]:
         n = 0
         for t in range(W):
@@ -405,7 +429,7 @@ def _contact_terms(ab, g, ld, band, x, zref, obs3d, mask3d, any3d, zv, floor, fl
                 for c in range(3):
                     jac[q, 0, c] = plane_n[c] * s1
                 bs[q] = (t * J + pen_joints[i]) * 3
-            _add_term(ab, g, ld, band, r, bs, e, e, e, jac, ej, ej, ej, 1, True, acc)
+            _add_term(ab, g, ld, band, r, bs, e, e, e, jac, ej, ej, ej, acc)
 
 
 _SIG = nb.types.Tuple((nb.float64, nb.int64))(
@@ -436,10 +460,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
     ej = np.zeros((0, 1, 1))
     t_ = np.empty(W * J, np.int64)
     k_ = np.empty(W * J, np.int64)
-    any3d = False
-    for t in range(W):
-        for k in range(J):
-            any3d |= mask3d[t, k]
+    any3d = mask3d.any()            # not a literal False |= ...: that compiles _contact_terms twice
     # 2D reprojection, weighted by confidence, Huber
     if has_cam:
         n = 0
@@ -466,7 +487,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
                 for a in range(2):
                     for i in range(3):
                         jac[q, a, i] *= sh
-            _add_term(ab, g, ld, band, r, (tt * J + kk) * 3, e, e, e, jac, ej, ej, ej, 1, True, acc)
+            _add_term(ab, g, ld, band, r, (tt * J + kk) * 3, e, e, e, jac, ej, ej, ej, acc)
     # 3D keypoints: root-relative (+ the coarse root) or absolute
     if any3d:
         if rel3d:
@@ -488,7 +509,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
             for q in range(n):
                 sc[0, q] = h[q] / s3d
                 sc[1, q] = -sc[0, q]
-            _scalar_term(ab, g, ld, band, r, bs, sc, 2, True, acc)
+            _scalar_term(ab, g, ld, band, r, bs, sc, acc)
             n = 0
             for t in range(W):
                 if mask3d[t, root]:
@@ -503,7 +524,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
                     for i in range(3):
                         r[q, i] = (x[t, root, i] - obs3d[t, root, i]) * s
                     bs[0, q] = (t * J + root) * 3
-                _scalar_term(ab, g, ld, band, r, bs, sc, 1, True, acc)
+                _scalar_term(ab, g, ld, band, r, bs, sc, acc)
         else:
             n = 0
             for t in range(W):
@@ -522,7 +543,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
             _scale_rows(r, h)
             for q in range(n):
                 sc[0, q] = h[q] / s3d
-            _scalar_term(ab, g, ld, band, r, bs, sc, 1, True, acc)
+            _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     # bone lengths and branch rigidity
     nb_, npair = bone_child.shape[0], pairs.shape[0]
     tb, tg = np.empty(W * nb_, np.int64), np.empty(W * nb_)
@@ -551,7 +572,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
                     r[q, i] = (x[t + 1, k, i] - 2 * x[t, k, i] + x[t - 1, k, i]) * s
                 bs[0, q], bs[1, q], bs[2, q] = ((t - 1) * J + k) * 3, (t * J + k) * 3, ((t + 1) * J + k) * 3
                 sc[0, q], sc[1, q], sc[2, q] = s, -2 * s, s
-        _scalar_term(ab, g, ld, band, r, bs, sc, 3, False, acc)
+        _scalar_grad(ab, g, ld, band, r, bs, sc, acc)
     # the pelvis's turn per frame (off at sigma 0)
     if W >= 2 and spelvis > 0:
         lh, rh = hips[0], hips[1]
@@ -565,7 +586,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
             bs[0, q], bs[1, q] = (t * J + lh) * 3, (t * J + rh) * 3
             bs[2, q], bs[3, q] = ((t - 1) * J + lh) * 3, ((t - 1) * J + rh) * 3
             sc[0, q], sc[1, q], sc[2, q], sc[3, q] = 1.0 * 1.0 * s, 1.0 * -1.0 * s, -1.0 * 1.0 * s, -1.0 * -1.0 * s
-        _scalar_term(ab, g, ld, band, r, bs, sc, 4, True, acc)
+        _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     # weak velocity prior (constant J^T J)
     if W >= 2:
         n, s = (W - 1) * J, 1.0 / svel
@@ -578,7 +599,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
                     r[q, i] = (x[t, k, i] - x[t - 1, k, i]) * s
                 bs[0, q], bs[1, q] = (t * J + k) * 3, ((t - 1) * J + k) * 3
                 sc[0, q], sc[1, q] = s, -s
-        _scalar_term(ab, g, ld, band, r, bs, sc, 2, False, acc)
+        _scalar_grad(ab, g, ld, band, r, bs, sc, acc)
     # an unobserved joint keeps its pose relative to the root
     if W >= 2 and shold > 0:
         n = 0
@@ -609,7 +630,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
                 bs[0, q], bs[1, q] = (t * J + k) * 3, (t * J + root) * 3
                 bs[2, q], bs[3, q] = ((t - 1) * J + k) * 3, ((t - 1) * J + root) * 3
                 sc[0, q], sc[1, q], sc[2, q], sc[3, q] = s, -s, -s, s
-            _scalar_term(ab, g, ld, band, r, bs, sc, 4, True, acc)
+            _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     # emitted frames stay near where they were emitted; locked emitted foot points exactly
     anyemit = False
     for t in range(W):
@@ -638,7 +659,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
             for i in range(3):
                 r[q, i] = (x[t, k, i] - emit_m[t, k, i]) * s
             bs[0, q], sc[0, q] = (t * J + k) * 3, s
-        _scalar_term(ab, g, ld, band, r, bs, sc, 1, True, acc)
+        _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     # the torso's bending prior: rows (2W, 3), Spine's of every frame, then Chest's
     s = 1.0 / sbend
     inv = np.empty(3)
@@ -656,7 +677,7 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
             for i in range(3):
                 bs[i, q] = (t * J + rod[kb + i]) * 3
             sc[0, q], sc[1, q], sc[2, q] = c0, c1, c2
-    _scalar_term(ab, g, ld, band, r, bs, sc, 3, True, acc)
+    _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     # frames without 3D: the hips-to-shoulders distances held at the rest pose's
     if strunk > 0:
         n = 0
@@ -702,5 +723,5 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
             for q in range(n):
                 sc[0, q] = h[q] * s
                 sc[1, q] = -h[q] * s
-            _scalar_term(ab, g, ld, band, r, bs, sc, 2, True, acc)
+            _scalar_term(ab, g, ld, band, r, bs, sc, acc)
     return acc[0], int(acc[1])

@@ -12,7 +12,7 @@ python3 -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -e '.[test]'
 # Compile the numba kernels now (nodes/_assembly.py, kinematics/_retract.py, kinematics/_ik.py:
-# about 40 s of CPU on a 2-core machine, most of it the compiled terms), cached in __pycache__
+# about 25 s of CPU on a 2-core machine, most of it the compiled terms), cached in __pycache__
 # beside them, so that the first run or test loads them (~0.3 s) instead of compiling before
 # its first frame (docs/speed.md).
 .venv/bin/python -c "import planted.nodes._solver"
