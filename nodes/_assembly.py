@@ -693,7 +693,8 @@ def standard_terms(x, stage, has_cam, cam, uv, conf2d, zref, obs3d, mask3d, rel3
             ch, pa = np.empty(4 * n, np.int64), np.empty(4 * n, np.int64)
             for q in range(n):
                 for i in range(4):
-                    tb[4 * q + i], ch[4 * q + i], pa[4 * q + i], tg[4 * q + i] = t_[q], trunk_a[i], trunk_b[i], trunk_d[i]
+                    tb[4 * q + i], ch[4 * q + i], pa[4 * q + i] = t_[q], trunk_a[i], trunk_b[i]
+                    tg[4 * q + i] = trunk_d[i]
             _dist(ab, g, ld, band, x, tb, ch, pa, tg, strunk, acc, J)
     if stage >= 2:
         _contact_terms(ab, g, ld, band, x, zref, obs3d, mask3d, any3d, zv, floor, floor_h, plane_n,

@@ -662,7 +662,6 @@ def standard_terms_current() -> bool:
 
 
 _WEIGHT_VECTORS: dict = {}
-_NO_IDX = np.zeros(0, np.int64)
 
 
 def _weights_vector(w: Weights) -> np.ndarray:
