@@ -4,7 +4,9 @@ The numpy assembly (`_solver.normal_equations_numpy`) builds every J^T J and J^T
 every Term as arrays, concatenates them and sums them with `np.bincount`: about sixty numpy
 calls per solve on arrays of a few hundred numbers, where the calls cost more than the
 arithmetic. Here one call per Term (`term`; per slot pair and per slot for a term of more
-than four slots) writes straight into the band.
+than four slots) writes straight into the band; and `standard_terms` (the second half of
+this module) builds the Terms of `_solver.terms` themselves and assembles them, all in one
+call per solve.
 
 Same bits as the numpy assembly: `bincount` adds its weights to each bin in the order they
 come; the kernels visit terms, slot pairs, rows and block entries in that same order and
@@ -18,7 +20,9 @@ copy: entry (row r, column c), r >= c, at c * ld + (r - c), ld = band + 1 (the d
 kept); an entry further than `band` from the diagonal is counted, not written.
 
 Compiled with explicit signatures, cached on disk (`cache=True`: the first import on a
-machine compiles, later ones load; docs/speed.md gives both times), GIL released.
+machine compiles, later ones load; docs/speed.md gives both times), GIL released. One
+module on purpose: numba's cache sees a change only in the file of the function it
+compiled, and `standard_terms` calls `term`.
 """
 from __future__ import annotations
 
