@@ -234,10 +234,11 @@ ROWS = {   # name -> (preview params or None, reader, source params)
 }
 LEVERS = {
     "web unwatched": ({}, False, {}),
-    "web as before": ({"on_demand": False, "nice": 0, "width": 1280, "height": 720}, True, {}),
+    "web as before": ({"on_demand": False, "nice": 0, "sched_idle": False, "width": 1280, "height": 720}, True, {}),
+    "web niced only": ({"sched_idle": False}, True, {}),
     "web 1280x720": ({"width": 1280, "height": 720}, True, {}),
     "pose 1 thread, web": ({}, True, {"threads": 1}),
-    "before (web, 1 thread)": ({"on_demand": False, "nice": 0, "width": 1280, "height": 720}, True,
+    "before (web, 1 thread)": ({"on_demand": False, "nice": 0, "sched_idle": False, "width": 1280, "height": 720}, True,
                                {"threads": 1}),
     "auto, web 640x360": ({"width": 640, "height": 360}, True, {"model": "auto"}),
 }

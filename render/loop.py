@@ -83,9 +83,10 @@ class RenderLoop(threading.Thread):
 
     def __init__(self, width: int, height: int, emit, idle=None, lossless: bool = False,
                  camera: OrbitCamera | None = None, idle_s: float = 0.03, name: str = "render",
-                 nice: int = 0):
+                 nice: int = 0, sched_idle: bool = False):
         super().__init__(name=name, daemon=True)
         self.nice = int(nice)
+        self.sched_idle = bool(sched_idle)
         self.width, self.height = width, height
         self.emit, self.idle = emit, idle
         self.box = Lossless() if lossless else Mailbox()
@@ -98,7 +99,7 @@ class RenderLoop(threading.Thread):
         self.rendered = 0
         self.submitted = 0
         self.errors = 0                 # frames that failed to render (logged once)
-        self._busy = False
+        self._rendering = False         # a frame is being drawn now (the render thread's flag)
         self._last = None
         self._render_dt = None
         self._input_dt = None
@@ -114,14 +115,20 @@ class RenderLoop(threading.Thread):
         self.submitted += 1
         self.box.put(frame)
 
+    @property
+    def busy(self) -> bool:
+        """A frame is being rendered or waits in the mailbox: a frame submitted now would
+        wait (or, latest wins, replace the waiting one). False: it would start at once."""
+        return self._rendering or not self.box.empty()
+
     def wait_idle(self, timeout_s: float = 10.0) -> bool:
         """Block until every submitted frame was rendered or dropped (end of stream)."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and self.is_alive():
-            if self.box.empty() and not self._busy:
+            if not self.busy:
                 return True
             time.sleep(0.005)
-        return not self.is_alive() or (self.box.empty() and not self._busy)
+        return not self.is_alive() or not self.busy
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self.stopping.set()
@@ -172,15 +179,24 @@ class RenderLoop(threading.Thread):
         return draw_text(img, overlay_lines(frame, st))
 
     def lower_priority(self) -> None:
-        """This thread's nice value raised to self.nice (Linux: nice is per thread). Called
-        before the GL context exists, so llvmpipe's rasteriser threads, which it starts,
-        inherit it: the preview then takes only CPU time the pipeline leaves over."""
-        if self.nice <= 0 or not hasattr(os, "setpriority"):
+        """This thread's nice value raised to self.nice (Linux: nice is per thread) and, with
+        sched_idle, its policy SCHED_IDLE. Called before the GL context exists, so llvmpipe's
+        rasteriser threads, which it starts, inherit both.
+
+        Why both: nice orders threads only within their task group, and with the kernel's
+        autogroups (on by default) each node process, in its own session, is its own group
+        (sched(7)), so a niced render thread competes with recon and the VMC sink at full
+        weight. A SCHED_IDLE thread is preempted by any other thread that wakes on its core
+        (a frame reaching recon or the VMC sink), and the scheduler counts a core that runs
+        only SCHED_IDLE threads as free when it places a waking one."""
+        if not hasattr(os, "setpriority"):
             return
         tid = threading.get_native_id()
         try:
-            if os.getpriority(os.PRIO_PROCESS, tid) < self.nice:
+            if self.nice > 0 and os.getpriority(os.PRIO_PROCESS, tid) < self.nice:
                 os.setpriority(os.PRIO_PROCESS, tid, self.nice)
+            if self.sched_idle and hasattr(os, "SCHED_IDLE"):
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
         except OSError as e:            # a sandbox without the call: render at the process's priority
             log.debug("render thread: cannot lower its priority (%s)", e)
 
@@ -202,7 +218,7 @@ class RenderLoop(threading.Thread):
                     if self.idle is None or not self.idle() or self._last is None:
                         continue
                     frame = self._last
-                self._busy = True
+                self._rendering = True
                 t0 = time.perf_counter()
                 try:
                     img = self.draw(scene, frame, new)
@@ -213,7 +229,7 @@ class RenderLoop(threading.Thread):
                     failures += 1
                     if self.errors == 1:
                         log.warning("preview: frame #%s not rendered: %s: %s", frame.frame, type(e).__name__, e)
-                    self._busy = False
+                    self._rendering = False
                     if failures >= 10:
                         raise
                     continue
@@ -222,10 +238,10 @@ class RenderLoop(threading.Thread):
                 if new:
                     self.rendered += 1
                 self._last = frame
-                self._busy = False
+                self._rendering = False
         except BaseException as e:     # reported by the sink; the pipeline keeps running
             self.error = e
-            self._busy = False
+            self._rendering = False
             log.error("preview render thread stopped: %s: %s", type(e).__name__, e)
         finally:
             scene.release()

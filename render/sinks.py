@@ -53,6 +53,9 @@ class PreviewOptions:
     height: int = option(720, "window height", "px")
     nice: int = option(10, "the render thread's nice value (0..19): above the pipeline's own 0 the "
                            "preview takes only the CPU time the capture leaves over")
+    sched_idle: bool = option(True, "render at the scheduler's idle priority (Linux SCHED_IDLE): any pipeline "
+                                    "thread that wakes on the render's core takes it at once; nice alone "
+                                    "orders threads only within the sink's own process (docs/preview.md)")
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,8 @@ class VideoOptions:
     lossless: bool | None = option(None, "render every frame (default: on with --fast, else latest wins)")
     nice: int = option(0, "the render thread's nice value (0..19); 0: live, the file gets the pipeline's "
                           "priority (the previews yield theirs)")
+    sched_idle: bool = option(False, "render at the scheduler's idle priority (Linux SCHED_IDLE), as the "
+                                     "previews do; off: the file keeps the pipeline's priority")
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,9 @@ class WebOptions:
                                    "`unwatched`); off: every frame the render thread has time for")
     nice: int = option(10, "the render thread's nice value (0..19): above the pipeline's own 0 the "
                            "preview takes only the CPU time the capture leaves over")
+    sched_idle: bool = option(True, "render at the scheduler's idle priority (Linux SCHED_IDLE): any pipeline "
+                                    "thread that wakes on the render's core takes it at once; nice alone "
+                                    "orders threads only within the sink's own process (docs/preview.md)")
 
 
 class RenderSink(Sink):
@@ -93,18 +101,19 @@ class RenderSink(Sink):
     takes_people = True             # draws everyone of a people frame (stream/people.py)
     lossless = False
 
-    def __init__(self, width: int = 1280, height: int = 720, nice: int = 0, **params):
+    def __init__(self, width: int = 1280, height: int = 720, nice: int = 0, sched_idle: bool = False, **params):
         super().__init__(**params)
         self.width, self.height = int(width), int(height)
         if type(nice) is not int or not 0 <= nice <= 19:
             raise ConfigError(f"{type(self).__name__}: nice must be an integer in [0, 19], not {nice!r}")
-        self.nice = nice
+        self.nice, self.sched_idle = nice, bool(sched_idle)
         self.loop: RenderLoop | None = None
         self._reported = False
 
     def setup(self) -> None:
         self.loop = RenderLoop(self.width, self.height, self.emit, idle=self.idle,
-                               lossless=self.lossless, name=f"render-{type(self).__name__}", nice=self.nice)
+                               lossless=self.lossless, name=f"render-{type(self).__name__}", nice=self.nice,
+                               sched_idle=self.sched_idle)
         self.loop.start()
         if not self.loop.ready.wait(20.0):
             raise ConfigError(f"{type(self).__name__}: render thread did not start in 20 s")
@@ -163,8 +172,8 @@ class PreviewSink(RenderSink):
     Closing the window stops the preview only (the run goes on, the rest is counted)."""
     Options = PreviewOptions
 
-    def __init__(self, width: int = 1280, height: int = 720, nice: int = 10, **params):
-        super().__init__(width, height, nice, **params)
+    def __init__(self, width: int = 1280, height: int = 720, nice: int = 10, sched_idle: bool = True, **params):
+        super().__init__(width, height, nice, sched_idle, **params)
         self._pg = None
         self._screen = None
         self.closed = False

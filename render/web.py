@@ -290,8 +290,9 @@ class WebSink(RenderSink):
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, width: int = 960,
                  height: int = 540, quality: int = 80, allow_remote: bool = False,
-                 max_clients: int = MAX_CLIENTS, on_demand: bool = True, nice: int = 10, **params):
-        super().__init__(width, height, nice, **params)
+                 max_clients: int = MAX_CLIENTS, on_demand: bool = True, nice: int = 10,
+                 sched_idle: bool = True, **params):
+        super().__init__(width, height, nice, sched_idle, **params)
         if host not in LOOPBACK and allow_remote is not True:
             raise ConfigError(f"web:{host}:{port}: {host} is not loopback; the preview listens beyond "
                               "this machine only with allow_remote = true (--param web.allow_remote=true)")
@@ -368,7 +369,7 @@ class WebSink(RenderSink):
             super().write(frame)
             return
         with self._held_lock:
-            if self.latest.waiting and self.loop.box.empty() and not self.loop._busy:
+            if self.latest.waiting and not self.loop.busy:
                 self._drop_held()
                 super().write(frame)
             else:

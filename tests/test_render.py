@@ -304,17 +304,26 @@ def test_hud_says_no_rate_before_there_is_one():
     assert "render  30.0 fps" in overlay_lines(f, {"render_fps": 30.0, "input_fps": 0.0})[1]
 
 
-def _nice_of(tid: int) -> int:
+def _stat_of(tid: int) -> list[str]:
     with open(f"/proc/self/task/{tid}/stat") as fh:
-        return int(fh.read().rsplit(")", 1)[1].split()[16])      # field 19: nice
+        return fh.read().rsplit(")", 1)[1].split()            # from field 3 (state) on
 
 
-def test_render_thread_and_its_rasteriser_threads_run_niced():
-    """nice=10: the render thread (and llvmpipe's threads, started by its GL context) yield
-    the cores to the pipeline; the caller's thread keeps its priority."""
+def _nice_of(tid: int) -> int:
+    return int(_stat_of(tid)[16])                              # field 19: nice
+
+
+def _policy_of(tid: int) -> int:
+    return int(_stat_of(tid)[38])                              # field 41: scheduling policy
+
+
+@pytest.mark.parametrize("sched_idle", [False, True])
+def test_render_thread_and_its_rasteriser_threads_run_niced(sched_idle):
+    """nice=10 (and SCHED_IDLE when asked): the render thread and llvmpipe's threads, started
+    by its GL context, yield the cores to the pipeline; the caller's thread keeps its priority."""
     from planted.render.loop import RenderLoop
     before = set(os.listdir("/proc/self/task"))
-    loop = RenderLoop(W, H, emit=lambda *_: None, nice=10)
+    loop = RenderLoop(W, H, emit=lambda *_: None, nice=10, sched_idle=sched_idle)
     loop.start()
     try:
         assert loop.ready.wait(20) and loop.error is None
@@ -322,8 +331,19 @@ def test_render_thread_and_its_rasteriser_threads_run_niced():
         assert _nice_of(threading.get_native_id()) == 0
         started = [int(t) for t in set(os.listdir("/proc/self/task")) - before]
         assert started and all(_nice_of(t) >= 10 for t in started)   # Mesa's disk-cache thread: 19
+        idle = [_policy_of(t) == os.SCHED_IDLE for t in started]   # (Mesa's disk cache asks for SCHED_BATCH)
+        assert all(idle) if sched_idle else not any(idle), [(_policy_of(t), t) for t in started]
+        assert _policy_of(threading.get_native_id()) == os.SCHED_OTHER
     finally:
         loop.stop()
+
+
+def test_preview_sinks_render_at_idle_priority_by_default():
+    """The web and window previews ask for SCHED_IDLE (their nice alone would order threads
+    only within the sink's process, docs/preview.md); the video file keeps the pipeline's."""
+    from planted.render.web import WebSink
+    assert WebSink(port=0).sched_idle and PreviewSink(640, 360).sched_idle
+    assert not VideoSink("x.mp4").sched_idle
 
 
 def test_render_sink_nice_is_checked():
