@@ -73,6 +73,23 @@ class Lossless:
         return self._q.empty()
 
 
+class Rate:
+    """Events per second, from an exponential moving average of the intervals between mark()s."""
+
+    def __init__(self, weight: float = 0.1):
+        self.weight, self.dt_s, self.last_s = weight, None, None
+
+    def mark(self, now_s: float) -> None:
+        if self.last_s is not None:
+            dt = now_s - self.last_s
+            self.dt_s = dt if self.dt_s is None else (1 - self.weight) * self.dt_s + self.weight * dt
+        self.last_s = now_s
+
+    @property
+    def per_s(self) -> float:
+        return 1.0 / self.dt_s if self.dt_s else 0.0
+
+
 class RenderLoop(threading.Thread):
     """Renders frames on its own thread (the GL context lives and dies here).
 
@@ -101,17 +118,20 @@ class RenderLoop(threading.Thread):
         self.errors = 0                 # frames that failed to render (logged once)
         self._rendering = False         # a frame is being drawn now (the render thread's flag)
         self._last = None
-        self._render_dt = None
-        self._input_dt = None
-        self._last_input = None
+        self._render_s = None           # time per render (EMA)
+        self._renders = Rate()          # images rendered per second
+        self._inputs = Rate()           # frames the sink got per second, rendered or not
 
     # -- called from the pipeline's thread --------------------------------------------
-    def submit(self, frame) -> None:
-        now = time.monotonic()
-        if self._last_input is not None:
-            dt = now - self._last_input
-            self._input_dt = dt if self._input_dt is None else 0.9 * self._input_dt + 0.1 * dt
-        self._last_input = now
+    def arrived(self) -> None:
+        """The sink got a frame (counted in the input rate, whether it is rendered or not:
+        the web sink on demand renders only what a client asks for)."""
+        self._inputs.mark(time.monotonic())
+
+    def submit(self, frame, new_input: bool = True) -> None:
+        """Render `frame` (latest wins); new_input=False: the sink counted it with arrived()."""
+        if new_input:
+            self.arrived()
         self.submitted += 1
         self.box.put(frame)
 
@@ -141,8 +161,10 @@ class RenderLoop(threading.Thread):
 
     # -- the render thread ------------------------------------------------------------
     def stats(self) -> dict:
-        return {"render_fps": 1.0 / self._render_dt if self._render_dt else 0.0,
-                "input_fps": 1.0 / self._input_dt if self._input_dt else 0.0,
+        """render_fps: images rendered per second (on demand: as fast as the clients take
+        them); input_fps: frames the sink gets per second; render_ms: time per image."""
+        return {"render_fps": self._renders.per_s, "input_fps": self._inputs.per_s,
+                "render_ms": 1e3 * self._render_s if self._render_s else 0.0,
                 "dropped": self.dropped, "rendered": self.rendered}
 
     def draw(self, scene: Scene, frame, new: bool) -> np.ndarray:
@@ -234,7 +256,8 @@ class RenderLoop(threading.Thread):
                         raise
                     continue
                 dt = time.perf_counter() - t0
-                self._render_dt = dt if self._render_dt is None else 0.9 * self._render_dt + 0.1 * dt
+                self._render_s = dt if self._render_s is None else 0.9 * self._render_s + 0.1 * dt
+                self._renders.mark(time.monotonic())
                 if new:
                     self.rendered += 1
                 self._last = frame

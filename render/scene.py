@@ -32,6 +32,10 @@ def track_rgb(track: int) -> np.ndarray:
     c = TRACK_RGB[int(track) % len(TRACK_RGB)]
     return np.stack([c, 0.6 * c + 0.4, 0.8 * c])
 BACKGROUND = (0.11, 0.12, 0.14)
+# Tessellation: llvmpipe's cost per image follows the triangle count more than the pixels
+# (960x540: the empty scene 1.6 ms of CPU, the person and the trails' 176 segments 4.5 ms
+# more), so the trails, a few pixels across, are 4-sided prisms, and the spheres 8 x 12.
+SPHERE_RINGS, SPHERE_SEGMENTS, CYLINDER_SEGMENTS, TRAIL_SEGMENTS = 8, 12, 12, 4
 MAX_CYLINDERS = 1024
 MAX_SPHERES = 128
 BONE_RADIUS_M, JOINT_RADIUS_M, MARKER_RADIUS_M, TRAIL_RADIUS_M = 0.02, 0.028, 0.04, 0.008
@@ -75,7 +79,7 @@ def create_context():
                            "libgl1-mesa-dri (scripts/setup.sh does)") from None
 
 
-def uv_sphere(rings: int = 10, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
+def uv_sphere(rings: int = SPHERE_RINGS, segments: int = SPHERE_SEGMENTS) -> tuple[np.ndarray, np.ndarray]:
     """Unit sphere -> vertices (V, 3) float32 (also the normals), triangle indices (T*3,) int32."""
     th = np.linspace(0, np.pi, rings + 1)[:, None]
     ph = np.linspace(0, 2 * np.pi, segments + 1)[None, :]
@@ -88,7 +92,7 @@ def uv_sphere(rings: int = 10, segments: int = 16) -> tuple[np.ndarray, np.ndarr
     return v.astype("f4"), idx.astype("i4")
 
 
-def unit_cylinder(segments: int = 12) -> tuple[np.ndarray, np.ndarray]:
+def unit_cylinder(segments: int = CYLINDER_SEGMENTS) -> tuple[np.ndarray, np.ndarray]:
     """Side of a radius-1 cylinder, y in [0, 1] -> interleaved (V, 6) pos+normal, indices."""
     ph = np.linspace(0, 2 * np.pi, segments + 1)
     ring = np.stack([np.cos(ph), np.zeros_like(ph), np.sin(ph)], -1)
@@ -157,14 +161,15 @@ class Scene:
         self.sph_prog = ctx.program(vertex_shader=_shader("sphere.vert.glsl"), fragment_shader=frag)
         self.line_prog = ctx.program(vertex_shader=_shader("line.vert.glsl"),
                                      fragment_shader=_shader("line.frag.glsl"))
-        cv, ci = unit_cylinder()
         sv, si = uv_sphere()
         self.cyl_inst = ctx.buffer(reserve=MAX_CYLINDERS * 11 * 4, dynamic=True)
+        self.trail_inst = ctx.buffer(reserve=MAX_CYLINDERS * 11 * 4, dynamic=True)
         self.sph_inst = ctx.buffer(reserve=MAX_SPHERES * 8 * 4, dynamic=True)
-        self.cyl_vao = ctx.vertex_array(self.cyl_prog, [
+        self.cyl_vao, self.trail_vao = (ctx.vertex_array(self.cyl_prog, [
             (ctx.buffer(cv.tobytes()), "3f 3f", "in_pos", "in_normal"),
-            (self.cyl_inst, "3f 3f 1f 4f/i", "i_a", "i_b", "i_radius", "i_color"),
+            (inst, "3f 3f 1f 4f/i", "i_a", "i_b", "i_radius", "i_color"),
         ], index_buffer=ctx.buffer(ci.tobytes()), index_element_size=4)
+            for (cv, ci), inst in ((unit_cylinder(), self.cyl_inst), (unit_cylinder(TRAIL_SEGMENTS), self.trail_inst)))
         self.sph_vao = ctx.vertex_array(self.sph_prog, [
             (ctx.buffer(sv.tobytes()), "3f", "in_pos"),
             (self.sph_inst, "3f 1f 4f/i", "i_center", "i_radius", "i_color"),
@@ -183,13 +188,14 @@ class Scene:
         self._lines = moderngl.LINES
 
     def instances(self, view: PoseView | None, trails: FootTrails | None, more=()):
-        """Per-instance float32 rows: cylinders (C, 11) = a, b, radius, rgba; spheres (S, 8).
+        """Per-instance float32 rows: cylinders (C, 11) = a, b, radius, rgba; spheres (S, 8);
+        trail segments (T, 11) like the cylinders.
         more -- further people: [(PoseView, (3, 3) side colours)] (track_rgb)."""
-        cyl, sph = [], []
+        cyl, sph, trail = [], [], np.zeros((0, 11), "f4")
         if trails is not None:
             a, b, c = trails.segments()
             col = np.array([[0.5, 0.5, 0.5], [0.8, 0.2, 0.15], [0.1, 0.7, 0.2]])[c + 1]
-            cyl.append(np.c_[a, b, np.full(len(a), TRAIL_RADIUS_M), col, np.zeros(len(a))])
+            trail = np.c_[a, b, np.full(len(a), TRAIL_RADIUS_M), col, np.zeros(len(a))].astype("f4")[:MAX_CYLINDERS]
         for view, rgb in [(view, SIDE_RGB), *more]:
             if view is None or not view.present.any():
                 continue
@@ -206,7 +212,7 @@ class Scene:
             sph.append(np.c_[view.feet_m[fp], np.full(fp.sum(), MARKER_RADIUS_M), col[fp], np.ones(fp.sum())])
         cyl = np.concatenate(cyl).astype("f4") if cyl else np.zeros((0, 11), "f4")
         sph = np.concatenate(sph).astype("f4") if sph else np.zeros((0, 8), "f4")
-        return cyl[:MAX_CYLINDERS], sph[:MAX_SPHERES]
+        return cyl[:MAX_CYLINDERS], sph[:MAX_SPHERES], trail
 
     def render(self, view: PoseView | None, camera: OrbitCamera,
                trails: FootTrails | None = None, more=()) -> np.ndarray:
@@ -216,7 +222,7 @@ class Scene:
         vp = (FLIP_Y @ camera.view_proj(self.width, self.height)).T.astype("f4").tobytes()
         for prog in (self.cyl_prog, self.sph_prog, self.line_prog):
             prog["u_view_proj"].write(vp)
-        cyl, sph = self.instances(view, trails, more)
+        cyl, sph, trail = self.instances(view, trails, more)
         self.fbo.use()
         ctx.enable(self._depth_test)
         ctx.clear(*BACKGROUND[::-1], 1.0)        # BGR like the shaders
@@ -224,6 +230,9 @@ class Scene:
         if len(cyl):
             self.cyl_inst.write(cyl.tobytes())
             self.cyl_vao.render(instances=len(cyl))
+        if len(trail):
+            self.trail_inst.write(trail.tobytes())
+            self.trail_vao.render(instances=len(trail))
         if len(sph):
             self.sph_inst.write(sph.tobytes())
             self.sph_vao.render(instances=len(sph))

@@ -121,6 +121,11 @@ class RenderSink(Sink):
             raise ConfigError(f"{type(self).__name__}: {self.loop.error}")
 
     def write(self, frame) -> None:
+        self.render(frame)
+
+    def render(self, frame, new_input: bool = True) -> None:
+        """Hand `frame` to the render thread (new_input=False: a frame the sink held back,
+        already counted in the input rate)."""
         if self.loop is None:
             self.setup()
         if self.loop.error is not None or not self.loop.is_alive():
@@ -130,7 +135,7 @@ class RenderSink(Sink):
                 log.error("%s: render thread is down (%s); frames are counted, not shown",
                           type(self).__name__, self.loop.error)
             return
-        self.loop.submit(frame)
+        self.loop.submit(frame, new_input)
 
     def flush(self) -> list:
         if self.loop is not None:

@@ -366,15 +366,16 @@ class WebSink(RenderSink):
         is held, and a held frame replaced by a newer one is counted `unwatched`. So
         rendered + dropped + unwatched = frames written, and nobody watching costs nothing."""
         if not self.on_demand or self.loop is None:
-            super().write(frame)
+            self.render(frame)
             return
         with self._held_lock:
             if self.latest.waiting and not self.loop.busy:
                 self._drop_held()
-                super().write(frame)
+                self.render(frame)
             else:
                 self._drop_held()
                 self._held = frame
+                self.loop.arrived()
 
     def _drop_held(self) -> None:
         if self._held is not None:
@@ -386,7 +387,7 @@ class WebSink(RenderSink):
         with self._held_lock:
             frame, self._held = self._held, None
         if frame is not None:
-            super().write(frame)
+            self.render(frame, new_input=False)
 
     def teardown(self) -> None:
         with self._held_lock:           # the end: the held frame was never shown

@@ -255,7 +255,7 @@ def test_cli_people_option(tmp_path, capsys):
 
 def test_preview_draws_everyone_in_their_track_colour():
     from planted.render.loop import RenderLoop
-    from planted.render.overlay import overlay_lines
+    from planted.render.overlay import SEP, overlay_lines
     from planted.render.scene import Scene
     from tests.testpose import tpose_frame
     persons = []
@@ -276,9 +276,9 @@ def test_preview_draws_everyone_in_their_track_colour():
     cyan = np.nonzero((b > 1.6 * r) & (g > 1.6 * r) & (b > 120))[1]        # track 1
     assert len(yellow) > 200 and len(cyan) > 200
     assert yellow.mean() + 50 < cyan.mean()                                # track 0 is the one on the left
-    assert [x for x in overlay_lines(frame, {}) if x.startswith("slot")] == [
-        "slot 0  track 0  tracked  contact left_toe ON left_heel ON right_toe off right_heel off",
-        "slot 1  track 1  tracked  contact left_toe ON left_heel ON right_toe off right_heel off"]
+    assert [x.replace(SEP, "  ") for x in overlay_lines(frame, {}) if x.startswith("slot")] == [
+        "slot 0  track 0  tracked  left_toe ON  left_heel ON  right_toe off  right_heel off",
+        "slot 1  track 1  tracked  left_toe ON  left_heel ON  right_toe off  right_heel off"]
 
 
 @pytest.mark.parametrize("kind", ["jsonl", "mcap"])

@@ -17,7 +17,7 @@ from planted.render.scene import FLIP_Y, FootTrails, Scene
 from planted.render.sinks import PreviewSink, RenderSink, VideoSink, has_display
 from tests.testpose import tpose_frame, walk_frames
 from planted.stream.errors import ConfigError
-from planted.stream.layout import FOOT_POINT_INDEX, K25
+from planted.stream.layout import FOOT_POINT_INDEX, INDEX, K25
 from planted.stream.messages import Frame
 from tests.conftest import requires
 
@@ -302,6 +302,35 @@ def test_hud_says_no_rate_before_there_is_one():
     f = walk_frames(1)[0]
     assert "0.0 fps" not in overlay_lines(f, {"render_fps": 0.0, "input_fps": 0.0})[1]
     assert "render  30.0 fps" in overlay_lines(f, {"render_fps": 30.0, "input_fps": 0.0})[1]
+
+
+@pytest.mark.parametrize("size", [(960, 540), (640, 360), (1280, 720)])
+def test_hud_leaves_the_framed_head_free(size):
+    """The HUD wraps into a column on the left (HUD_WIDTH of the image): a person framed by
+    the camera, the centre of the image, keeps their head clear of it at every preview size."""
+    from planted.render.loop import RenderLoop
+    from planted.render.overlay import FONT, HUD_WIDTH, overlay_lines, wrap
+    w, h = size
+    f = tpose_frame()
+    f.hops = [("source.capture", 0), ("source", 15_000_000), ("cleanup", 17_000_000),
+              ("contacts", 18_500_000), ("recon", 25_000_000)]
+    loop = RenderLoop(w, h, emit=lambda *_: None)
+    scene = Scene(w, h)
+    try:
+        for _ in range(3):
+            loop.camera.frame(f["joints"].astype(float), f["joints"][8].astype(float))
+        img = loop.draw(scene, f, True)
+    finally:
+        scene.release()
+    scale = max(0.42, 0.5 * h / 720)
+    lines = wrap(overlay_lines(f, {"render_fps": 29.97, "input_fps": 29.97, "dropped": 123, "what": "joints"}),
+                 scale, int(HUD_WIDTH * w))
+    widths = [cv2.getTextSize(t, FONT, scale, 1)[0][0] for t in lines]
+    assert max(widths) <= HUD_WIDTH * w and any("latency" in t for t in lines)
+    box_w, box_h = max(widths) + 20, 8 + int(22 * scale / 0.5) * len(lines)
+    head = project(f["joints"][[INDEX["Nose"], INDEX["Neck"]]].astype(float), loop.camera.view_proj(w, h), w, h)
+    assert ((head[:, 0] > box_w) | (head[:, 1] > box_h)).all(), (head, box_w, box_h)
+    assert img[box_h + 4:, :box_w].mean() > 0                  # the scene is drawn beside it
 
 
 def _stat_of(tid: int) -> list[str]:

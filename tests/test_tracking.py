@@ -166,10 +166,10 @@ def test_cli_person_flag_sets_the_source_option():
 
 
 def test_preview_hud_shows_the_tracking_state():
-    from planted.render.overlay import overlay_lines
+    from planted.render.overlay import SEP, overlay_lines
     from planted.stream.messages import Frame
     lines = overlay_lines(Frame(frame=1, t_ns=0, meta={"tracking": "lost", "track": 3}), {})
-    assert "tracking lost  track 3" in lines
+    assert f"tracking lost{SEP}track 3" in lines
     assert not any(ln.startswith("tracking") for ln in overlay_lines(Frame(frame=1, t_ns=0), {}))
 
 

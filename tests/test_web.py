@@ -247,6 +247,9 @@ def test_on_demand_renders_only_what_a_reader_takes(web):
     stats = json.loads(_get(web.url + "stats.json")[2])
     held = int(web._held is not None)                       # the newest, counted at teardown
     assert stats["rendered"] + stats["dropped"] + stats["unwatched"] + held == feeder.written
+    # the HUD's rates on demand: the stream's (every frame written) and the reader's images
+    assert 30 < stats["input_fps"] < 75, stats          # the feeder's 60 fps, sleep-paced
+    assert 2 < stats["render_fps"] < 15, stats          # ~8 images/s taken
 
 
 def test_on_demand_off_renders_unwatched(tmp_path):
