@@ -29,12 +29,14 @@ Per run:
 and, below the table, where the latency goes: p50 of each step between consecutive hop
 stamps (a node's emit to the next node's emit = that hop + the next node's process()), from
 the VMC sink's latency_breakdown.
+  behind     frames recon gave one solve, not two, because they reached it late (its `behind`)
 --levers adds: the preview unwatched (no reader: on demand, it renders nothing), the preview
-as it was before (1280x720, every frame it can, not niced: on_demand=false nice=0), the
-preview at 1280x720 (on demand, niced), the pose on one thread, both as before (the
+as it was before (1280x720, every frame it can, not niced: on_demand=false nice=0
+sched_idle=false), niced only (no SCHED_IDLE), at 1280x720 (on demand, niced), capped at 15
+images/s (max_fps), recon's `behind = "stage2"`, the pose on one thread, both as before (the
 preview's read-back without the GIL stays), and model `auto` (the lite landmark model for a
 second after the source read a frame late) with the preview at 640x360. Defaults: the
-preview 960x540, on demand, nice 10 (docs/preview.md); the pose on 2 threads live.
+preview 960x540, on demand, nice 10 + SCHED_IDLE (docs/preview.md); the pose on 2 threads live.
 Targets (issue 14): zero drops, latency p99 <= 50 ms, CPU <= 75 % of two cores.
 """
 from __future__ import annotations
@@ -49,12 +51,14 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from bench._graph import load_line, run_standard  # noqa: E402
 from bench.latency import Receiver as LoopbackReceiver  # noqa: E402
 
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
@@ -154,25 +158,32 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bool = True,
-            source: dict | None = None) -> dict:
-    """preview: None (no web sink) or the web sink's params ({} = its defaults); source:
-    the video source's params beyond the bench's own (model, threads)."""
-    from planted.stream.graphs import standard_graph
-    from planted.stream.runner import run_graph
+@dataclass(frozen=True)
+class Row:
+    """One graph of the table. preview: None (no web sink) or the web sink's params ({}: its
+    defaults); reader: a client watches it; source, recon: params beyond the bench's own."""
+    preview: dict | None
+    reader: bool = True
+    source: dict = field(default_factory=dict)
+    recon: dict = field(default_factory=dict)
+
+
+def one_run(fps: float, frames: int, tmp: Path, row: Row) -> dict:
     from planted.stream.paths import SHARED_DATA
     video = SHARED_DATA / "video" / "hybrik_taiji.mp4"
+    preview = row.preview
     rx = Receiver()
     rx.start()
     web_port = free_port()
     sinks = ([f"web:127.0.0.1:{web_port}"] if preview is not None else []) + \
         [f"vmc:127.0.0.1:{rx.port}", f"mcap:{tmp / 'live.mcap'}"]
-    params = {"source": {"pace_fps": fps, "max_frames": frames, "skip_late": True, **(source or {})},
+    params = {"source": {"pace_fps": fps, "max_frames": frames, "skip_late": True, **row.source},
               "vmc": {"latency_breakdown": True}}
+    if row.recon:
+        params["recon"] = dict(row.recon)
     if preview is not None:
         params["web"] = dict(preview)
-    g = standard_graph(f"video:{video}", sinks, params)
-    rd = Reader(web_port) if preview is not None and reader else None
+    rd = Reader(web_port) if preview is not None and row.reader else None
     if rd is not None:
         rd.start()
     cpu: dict = {}
@@ -194,7 +205,7 @@ def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bo
         cpu["window"] = (ta, tb)
     th = threading.Thread(target=sample, daemon=True)
     th.start()
-    res = run_graph(g, mode="processes", fast=False)
+    run = run_standard(f"video:{video}", sinks, params, fast=False)
     th.join(5)
     time.sleep(0.2)
     rx.stop.set()
@@ -203,8 +214,7 @@ def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bo
         rd.stop.set()
         rd.join(6)
     got = rx.frames()
-    vmc = res.nodes.get("vmc", {}).get("counters", {})
-    src = res.nodes.get("source", {}).get("counters", {})
+    vmc, src = run.counters("vmc"), run.counters("source")
     arr = np.array([a for a, _ in got], np.float64)
     ts = np.array([t for _, t in got], np.float64)
     spread = (arr - arr[0]) * 1e-9 - (ts - ts[0]) if len(got) else np.zeros(1)
@@ -217,30 +227,33 @@ def one_run(fps: float, frames: int, tmp: Path, preview: dict | None, reader: bo
         ms_per_frame = 1e3 * cpu["s"] / n if n and cpu["s"] >= 0 else float("nan")
         if rd is not None:
             img_s = sum(cpu["window"][0] <= t < cpu["window"][1] for t in rd.got) / cpu["window_s"]
-    web = res.nodes.get("web", {}).get("counters", {})
-    return {"drops": res.total("drops") + int(src.get("skipped", 0)), "late": int(src.get("late", 0)),
+    web = run.counters("web")
+    return {"drops": run.drops + int(src.get("skipped", 0)), "late": int(src.get("late", 0)),
             "received": len(got),
             "frames": frames, "p50": vmc.get("e2e_latency_p50_us", 0) / 1e3,
             "p99": vmc.get("e2e_latency_p99_us", 0) / 1e3,
             "spread_ms": float(np.percentile(spread, 99) - np.percentile(spread, 50)) * 1e3,
             "cpu": cpu.get("pct", float("nan")), "cpu_window_s": cpu.get("window_s", 0.0),
             "img_s": img_s, "ms_frame": ms_per_frame, "steps": steps, "bad_images": rd.bad if rd is not None else 0,
-            "rendered": int(web.get("rendered", 0)), "threads": cpu.get("threads", {}), "exit": res.exit_code}
+            "rendered": int(web.get("rendered", 0)), "threads": cpu.get("threads", {}), "exit": run.exit,
+            "behind": int(run.counters("recon").get("behind", 0))}
 
 
-ROWS = {   # name -> (preview params or None, reader, source params)
-    "vmc + mcap (no preview)": (None, False, {}),
-    "web + vmc + mcap": ({}, True, {}),                      # the target graph, defaults, watched
+ROWS = {
+    "vmc + mcap (no preview)": Row(None, reader=False),
+    "web + vmc + mcap": Row({}),                             # the target graph, defaults, watched
 }
+OLD_WEB = {"on_demand": False, "nice": 0, "sched_idle": False, "width": 1280, "height": 720}
 LEVERS = {
-    "web unwatched": ({}, False, {}),
-    "web as before": ({"on_demand": False, "nice": 0, "sched_idle": False, "width": 1280, "height": 720}, True, {}),
-    "web niced only": ({"sched_idle": False}, True, {}),
-    "web 1280x720": ({"width": 1280, "height": 720}, True, {}),
-    "pose 1 thread, web": ({}, True, {"threads": 1}),
-    "before (web, 1 thread)": ({"on_demand": False, "nice": 0, "sched_idle": False, "width": 1280, "height": 720}, True,
-                               {"threads": 1}),
-    "auto, web 640x360": ({"width": 640, "height": 360}, True, {"model": "auto"}),
+    "web unwatched": Row({}, reader=False),
+    "web as before": Row(OLD_WEB),
+    "web niced only": Row({"sched_idle": False}),           # nice 10 without SCHED_IDLE
+    "web 1280x720": Row({"width": 1280, "height": 720}),
+    "web max 15 fps": Row({"max_fps": 15.0}),
+    "recon behind stage2": Row({}, recon={"behind": "stage2"}),
+    "pose 1 thread, web": Row({}, source={"threads": 1}),
+    "before (web, 1 thread)": Row(OLD_WEB, source={"threads": 1}),
+    "auto, web 640x360": Row({"width": 640, "height": 360}, source={"model": "auto"}),
 }
 
 
@@ -256,24 +269,26 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, metavar="N",
                     help="print the N threads (per node process) that took the most CPU in each run")
     a = ap.parse_args(argv)
-    print(f"live bench: hybrik_taiji.mp4 paced at {a.fps:g} fps, {a.frames} frames; load average "
-          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared: timings are noisy)")
+    print(load_line(f"live bench: hybrik_taiji.mp4 paced at {a.fps:g} fps, {a.frames} frames"))
     table = {**ROWS, **(LEVERS if a.levers else {})}
     if a.only:
-        table = {k: v for k, v in table.items() if k in a.only or v[0] is None}
+        unknown = set(a.only) - set(table)
+        if unknown:
+            ap.error(f"--only: no row {', '.join(sorted(unknown))}; rows: {', '.join(table)}")
+        table = {k: v for k, v in table.items() if k in a.only or v.preview is None}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(a.repeat):                     # interleaved: every row once per round
-            for name, (preview, reader, source) in table.items():
-                r = one_run(a.fps, a.frames, Path(tmp), preview, reader, source)
+            for name, row in table.items():
+                r = one_run(a.fps, a.frames, Path(tmp), row)
                 r["name"], r["load"] = name, os.getloadavg()[0]
                 rows.append(r)
     print(f"\n{'sinks':24s} {'drops':>5s} {'late':>5s} {'recv':>9s} {'p50 ms':>7s} {'p99 ms':>7s} "
-          f"{'spread ms':>9s} {'CPU %':>6s} {'ms/frame':>8s} {'img/s':>6s} {'load':>5s}  exit")
+          f"{'spread ms':>9s} {'CPU %':>6s} {'ms/frame':>8s} {'img/s':>6s} {'behind':>6s} {'load':>5s}  exit")
     for r in rows:
         print(f"{r['name']:24s} {r['drops']:5d} {r['late']:5d} {r['received']:4d}/{r['frames']:<4d} "
               f"{r['p50']:7.1f} {r['p99']:7.1f} {r['spread_ms']:9.1f} {r['cpu']:6.1f} {r['ms_frame']:8.1f} {r['img_s']:6.1f} "
-              f"{r['load']:5.1f}  {r['exit']}")
+              f"{r['behind']:6d} {r['load']:5.1f}  {r['exit']}")
     print("\nwhere the latency goes (p50 / p99 ms of each step, capture -> VMC datagram):")
     for r in rows:
         print(f"  {r['name']:24s} " + "  ".join(f"{k} {a:.1f}/{b:.1f}" for k, a, b in r["steps"]))

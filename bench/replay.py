@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -31,6 +30,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from bench._graph import load_line, run_standard  # noqa: E402
+
 INPUT = REPO / "tests" / "data" / "taiji_keypoints.jsonl"
 TARGET_FPS = 300.0
 
@@ -50,16 +52,10 @@ def write_take(path: Path, frames: int) -> None:
 
 
 def replay(src: Path, out: Path, stages, fast: bool = True) -> dict:
-    from planted.stream.graphs import standard_graph
-    from planted.stream.runner import run_graph
-    g = standard_graph(f"jsonl:{src}", [f"jsonl:{out}"], stages=stages)
-    t0 = time.perf_counter()
-    res = run_graph(g, mode="processes", fast=fast)
-    wall = time.perf_counter() - t0
-    sink = res.nodes["jsonl"]
-    return {"wall_s": wall, "sink_fps": float(sink.get("fps") or 0.0), "frames": int(sink.get("in", 0)),
-            "exit": res.exit_code, "drops": res.total("drops"), "lost": res.lost,
-            "cpu_s": {n: float(s.get("cpu_s") or 0.0) for n, s in res.nodes.items()}}
+    run = run_standard(f"jsonl:{src}", [f"jsonl:{out}"], stages=stages, fast=fast)
+    sink = run.node("jsonl")
+    return {"wall_s": run.wall_s, "sink_fps": float(sink.get("fps") or 0.0), "frames": int(sink.get("in", 0)),
+            "exit": run.exit, "drops": run.drops, "lost": run.result.lost, "cpu_s": run.cpu_s()}
 
 
 def joints(path: Path) -> dict[int, np.ndarray]:
@@ -110,8 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--recon-frames", type=int, default=1000)
     a = ap.parse_args(argv)
     from planted.stream.specs import STAGES
-    print(f"replay bench: {a.frames} frames of {INPUT.name} (forwards and backwards); "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared: timings are noisy)")
+    print(load_line(f"replay bench: {a.frames} frames of {INPUT.name} (forwards and backwards)"))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         take = tmp / "take.jsonl"

@@ -30,6 +30,7 @@ log = logging.getLogger("planted")
 class Node:
     name: str = ""                  # set by the runtime (the graph's node name)
     restart_count: int = 0          # set by the runtime: > 0 in a node restarted after a crash
+    fast: bool = False              # set by the runtime: the run is a lossless replay (--fast), not live
     # Ports, checked when a graph loads (planted.stream.graphs): `reads` lists groups of frame
     # arrays, at least one of each group must come from upstream; `emits` the arrays this node
     # adds to the frames it passes on (None: not known before the run, e.g. a recording).
@@ -64,7 +65,6 @@ class Node:
 
 class Source(Node):
     """A node with no input. `fast` means as fast as possible (lossless replay)."""
-    fast: bool = False
     start_at_ns: int = 0      # the runtime's: a live restart resumes at the present, not at frame 0
 
     def frames(self) -> Iterator[Frame]:

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import time
 
 import numpy as np
 
@@ -147,7 +148,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                  image_width: int | None = None, image_height: int | None = None, stage2_frames: int = 6,
                  lock_unseen: bool = True, calibration: str | None = None,
                  foot_lift: bool = True, lock_onset: bool = True, onset_radius_m: float = 0.05,
-                 onset_speed_mps: float = 1.5, camera_roll_deg: float | None = None, limb_3d_gate: float = 0.2, **params):
+                 onset_speed_mps: float = 1.5, camera_roll_deg: float | None = None, limb_3d_gate: float = 0.2,
+                 behind: str = "off", behind_ms: float = 35.0, **params):
         wfields = {f.name for f in dataclasses.fields(S.Weights)}
         wparams = {k: float(params.pop(k)) for k in list(params) if k in wfields}
         super().__init__(**params)
@@ -183,6 +185,9 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.lock_onset, self.onset_radius_m = bool(lock_onset), float(onset_radius_m)
         self.onset_speed_mps = float(onset_speed_mps)
         self.limb_3d_gate = float(limb_3d_gate)
+        if behind not in ("off", "stage2", "stage1"):
+            raise ValueError(f"behind must be off, stage2 or stage1, not {behind!r}")
+        self.behind, self.behind_ns = behind, int(float(behind_ms) * 1e6)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
         self.last_track = -1
@@ -298,7 +303,18 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         return sk.retract(x, self.lengths.value, feet_first=held, toe_anchor=toe)
 
     # -- per frame --------------------------------------------------------------------------
+    def _late(self, frame: Frame) -> bool:
+        """Live, with `behind` on: the frame reached recon behind_ms or more after its first hop
+        (the capture instant of a camera-like source), so it gets one solve (counted)."""
+        if self.behind == "off" or self.fast:
+            return False
+        if self.behind_ns > 0 and not (frame.hops and time.monotonic_ns() - int(frame.hops[0][1]) >= self.behind_ns):
+            return False
+        self.counters["behind"] += 1
+        return True
+
     def process(self, frame: Frame) -> list[Frame]:
+        late = self._late(frame)
         out: list[Frame] = []
         if self.last_t is not None and (frame.t_ns - self.last_t > self.reset_gap_ns or frame.t_ns < self.last_t):
             out += self.flush()                  # a gap or a seek: finish, restart (lengths kept)
@@ -351,7 +367,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.floor.step(self.x[-2, FOOT_POINT_INDEX[planted]].mean(0) if planted is not None and planted.any() else None,
                         frame.t_ns)
         pb = self._problem(cam_used, rel3d)
-        x, stage = self._solve(pb, row, cam_used, rel3d)
+        x, stage = self._solve(pb, row, cam_used, rel3d, late)
         if not np.isfinite(x).all():
             self.counters["solver_fallback"] += 1
             x = np.concatenate([self.x[:-1], self.x[-2:-1] if len(self.x) > 1 else self.x[-1:]])
@@ -418,16 +434,19 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         return bool(pb.zv[1:].any() or pb.floor.any() or (
             pb.penetration and (x[:, S.PEN_JOINTS] @ pb.plane[0] + pb.plane[1] < 0).any()))
 
-    def _solve(self, pb: S.Problem, row: _Row, cam, rel3d):
+    def _solve(self, pb: S.Problem, row: _Row, cam, rel3d, late: bool = False):
         """Stage 1, then stage 2 when a contact term is active. With stage 2 on, stage 1
         only moves the newest `stage1_frames` (onto their observations, older frames held)
         and stage 2 then re-optimises the whole window: one full-window solve per frame.
         Without active contact terms, stage 1 runs on the whole window and is the output,
-        exactly as with stage2=False."""
+        exactly as with stage2=False. A late frame (`behind`) gets one solve: stage 2 alone
+        from the new row's initialisation (behind = stage2, where a contact term is active),
+        or stage 1 on the newest frames only (no full-window stage 1)."""
         W = len(self.rows)
         two = self.stage2 and self.foot_lock != "never"
         k = min(self.stage1_frames, W)
-        if two and W > k + 2:
+        skip1, skip2 = late and self.behind == "stage2", late and self.behind == "stage1"
+        if (two or late) and W > k + 2 and not skip1:
             s0 = W - k - 2                      # two held frames carry the smoothness terms
             xs, _ = S.solve(self.x[s0:], pb.rows(s0), 1, self.iterations, project=self._project_rows(s0),
                             free_from=2)
@@ -435,7 +454,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         else:
             x1 = None
         self._update_locks(row, (x1 if x1 is not None else self.x)[-1], cam)
-        if two:
+        if two and not skip2:
             pb = self._problem(cam, rel3d)
             x1 = self.x if x1 is None else x1
             if self.weights.sigma_pose1_m > 0:
@@ -448,6 +467,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                 xs, _ = S.solve(x1[s0:], pb.rows(s0), 2, self.iterations2, project=self._project_rows(s0),
                                 free_from=2)
                 return np.concatenate([x1[:s0], xs]), 2
+        if late:                                # one solve: stage 1 on the newest frames
+            if x1 is not None and x1 is not self.x:
+                return x1, 1
+            if W > k + 2:
+                s0 = W - k - 2
+                xs, _ = S.solve(self.x[s0:], pb.rows(s0), 1, self.iterations, project=self._project_rows(s0),
+                                free_from=2)
+                return np.concatenate([self.x[:s0], xs]), 1
         x, _ = S.solve(self.x, pb, 1, self.iterations, project=self._project)
         return x, 1
 

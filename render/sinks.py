@@ -88,6 +88,9 @@ class WebOptions:
     on_demand: bool = option(True, "render and encode a frame only for a client waiting for one, as fast "
                                    "as the clients read (none watching: nothing rendered, counted "
                                    "`unwatched`); off: every frame the render thread has time for")
+    max_fps: float = option(0.0, "on demand: render at most this many images a second (0: as fast as the "
+                                 "clients read); a frame that comes sooner is held, counted `unwatched` if "
+                                 "replaced", "images/s")
     nice: int = option(10, "the render thread's nice value (0..19): above the pipeline's own 0 the "
                            "preview takes only the CPU time the capture leaves over")
     sched_idle: bool = option(True, "render at the scheduler's idle priority (Linux SCHED_IDLE): any pipeline "

@@ -291,7 +291,7 @@ class WebSink(RenderSink):
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, width: int = 960,
                  height: int = 540, quality: int = 80, allow_remote: bool = False,
                  max_clients: int = MAX_CLIENTS, on_demand: bool = True, nice: int = 10,
-                 sched_idle: bool = True, **params):
+                 sched_idle: bool = True, max_fps: float = 0.0, **params):
         super().__init__(width, height, nice, sched_idle, **params)
         if host not in LOOPBACK and allow_remote is not True:
             raise ConfigError(f"web:{host}:{port}: {host} is not loopback; the preview listens beyond "
@@ -301,6 +301,10 @@ class WebSink(RenderSink):
         self.allow_remote, self.max_clients = allow_remote, max_clients
         self.host, self.port, self.quality = host, int(port), int(quality)
         self.on_demand = bool(on_demand)
+        if not (isinstance(max_fps, (int, float)) and 0 <= max_fps <= 1000):
+            raise ConfigError(f"web: max_fps must be a number in [0, 1000], not {max_fps!r}")
+        self.min_interval_s = 1.0 / max_fps if max_fps else 0.0
+        self._last_render_s = -1e9      # when the newest render was handed over (monotonic s)
         self.latest = _Latest(self._client_waits if self.on_demand else None)
         self._held = None               # on demand: the newest frame, not rendered (yet)
         self._held_lock = threading.Lock()
@@ -369,7 +373,7 @@ class WebSink(RenderSink):
             self.render(frame)
             return
         with self._held_lock:
-            if self.latest.waiting and not self.loop.busy:
+            if self.latest.waiting and not self.loop.busy and self._due():
                 self._drop_held()
                 self.render(frame)
             else:
@@ -382,12 +386,23 @@ class WebSink(RenderSink):
             self._held = None
             self.counters["unwatched"] += 1
 
+    def _due(self) -> bool:
+        """max_fps allows a render now (and then it counts as the newest)."""
+        now = time.monotonic()
+        if now - self._last_render_s < self.min_interval_s:
+            return False
+        self._last_render_s = now
+        return True
+
     def _client_waits(self) -> None:
-        """A client started waiting for a newer JPEG (HTTP thread): render the held frame now."""
+        """A client started waiting for a newer JPEG (HTTP thread): render the held frame now
+        (with max_fps, once it is due: else the next frame written renders)."""
         with self._held_lock:
-            frame, self._held = self._held, None
-        if frame is not None:
-            self.render(frame, new_input=False)
+            frame = self._held
+            if frame is None or not self._due():
+                return
+            self._held = None
+        self.render(frame, new_input=False)
 
     def teardown(self) -> None:
         with self._held_lock:           # the end: the held frame was never shown

@@ -82,6 +82,8 @@ class NodeSpec:
         except TypeError as e:
             raise ConfigError(f"{self.cls}: {e}") from None
         node.name = self.name
+        if not hasattr(node, "frames"):          # (a source takes fast from from_spec)
+            node.fast = bool(run is not None and run.fast)   # so live-only policies (recon's `behind`) stay off
         return node
 
     def _per_track(self, klass, run: RunOptions | None):

@@ -264,3 +264,29 @@ def test_on_demand_off_renders_unwatched(tmp_path):
         feeder.join()
         sink.teardown()
     assert sink.counters["rendered"] > 3 and sink.counters["unwatched"] == 0
+
+
+def test_max_fps_caps_the_renders_a_greedy_reader_gets():
+    """max_fps: a reader that asks again at once still gets at most that many images a second;
+    the frames between are held and counted unwatched, as for a slow reader."""
+    sink = WebSink("127.0.0.1", 0, width=320, height=180, max_fps=8.0)
+    sink.setup()
+    feeder = Feeder(sink, fps=60.0)
+    feeder.start()
+    try:
+        seq, t_end = 0, time.monotonic() + 1.5
+        t_first = None
+        while time.monotonic() < t_end:
+            code, h, _ = _get(sink.url + f"frame.jpg?after={seq}")
+            if code == 200:
+                seq = int(h["X-Frame-Seq"])
+                t_first = t_first or time.monotonic()
+    finally:
+        feeder.stop.set()
+        feeder.join()
+        sink.teardown()
+    rendered = sink.counters["rendered"]
+    assert 4 <= rendered <= 8 * (time.monotonic() - t_first) + 3, rendered
+    assert sink.counters["unwatched"] > 3 * rendered
+    with pytest.raises(ConfigError, match="max_fps"):
+        WebSink("127.0.0.1", 0, max_fps=-1)
