@@ -33,7 +33,7 @@ the VMC sink's latency_breakdown.
 --levers adds: the preview unwatched (no reader: on demand, it renders nothing), the preview
 as it was before (1280x720, every frame it can, not niced: on_demand=false nice=0
 sched_idle=false), niced only (no SCHED_IDLE), at 1280x720 (on demand, niced), capped at 15
-images/s (max_fps), recon's `behind = "stage2"`, the pose on one thread, both as before (the
+images/s (max_fps), recon's `behind = "stage1"`, the pose on one thread, both as before (the
 preview's read-back without the GIL stays), and model `auto` (the lite landmark model for a
 second after the source read a frame late) with the preview at 640x360. Defaults: the
 preview 960x540, on demand, nice 10 + SCHED_IDLE (docs/preview.md); the pose on 2 threads live.
@@ -250,7 +250,7 @@ LEVERS = {
     "web niced only": Row({"sched_idle": False}),           # nice 10 without SCHED_IDLE
     "web 1280x720": Row({"width": 1280, "height": 720}),
     "web max 15 fps": Row({"max_fps": 15.0}),
-    "recon behind stage2": Row({}, recon={"behind": "stage2"}),
+    "recon behind stage1": Row({}, recon={"behind": "stage1"}),
     "pose 1 thread, web": Row({}, source={"threads": 1}),
     "before (web, 1 thread)": Row(OLD_WEB, source={"threads": 1}),
     "auto, web 640x360": Row({"width": 640, "height": 360}, source={"model": "auto"}),

@@ -24,11 +24,9 @@ class _ReconCore:
     stage1_frames: int = option(4, "with stage 2 on, stage 1 moves only this many newest frames", "frames")
     stage2_frames: int = option(6, "stage 2 moves only this many newest frames (at least lag + 2; 0: all)",
                                 "frames")
-    behind: str = option("off", "live (not --fast): a frame that reaches recon `behind_ms` after its capture gets one "
-                                "solve, not two, counted `behind`: stage2 = the zero-velocity stage alone where a "
-                                "contact term is active (feet stay planted), else stage 1 on the newest frames; "
-                                "stage1 = stage 1 on the newest frames only (no foot locks on that frame)",
-                         choices=("off", "stage2", "stage1"))
+    behind: str = option("off", "live (not --fast): stage1 = a frame that reaches recon `behind_ms` after its capture "
+                                "gets stage 1 on the newest frames only (one solve, no foot locks on that frame), "
+                                "counted `behind`; docs/speed.md measures its cost", choices=("off", "stage1"))
     behind_ms: float = option(35.0, "with `behind`: the age (capture -> recon) that makes a frame late (0: every "
                                     "frame, to measure what the policy costs)", "ms")
     foot_lock: str = option("auto", "auto: contacts decide; always; never (jumps, dance, water): no lock, "

@@ -185,8 +185,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.lock_onset, self.onset_radius_m = bool(lock_onset), float(onset_radius_m)
         self.onset_speed_mps = float(onset_speed_mps)
         self.limb_3d_gate = float(limb_3d_gate)
-        if behind not in ("off", "stage2", "stage1"):
-            raise ValueError(f"behind must be off, stage2 or stage1, not {behind!r}")
+        if behind not in ("off", "stage1"):
+            raise ValueError(f"behind must be off or stage1, not {behind!r}")
         self.behind, self.behind_ns = behind, int(float(behind_ms) * 1e6)
         self._lengths_args = (shape_s, refine_s, body_scale)
         self.lengths = _Lengths(*self._lengths_args)
@@ -439,14 +439,14 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         only moves the newest `stage1_frames` (onto their observations, older frames held)
         and stage 2 then re-optimises the whole window: one full-window solve per frame.
         Without active contact terms, stage 1 runs on the whole window and is the output,
-        exactly as with stage2=False. A late frame (`behind`) gets one solve: stage 2 alone
-        from the new row's initialisation (behind = stage2, where a contact term is active),
-        or stage 1 on the newest frames only (no full-window stage 1)."""
+        exactly as with stage2=False. A late frame (`behind`) gets one solve: stage 1 on the
+        newest frames only. (Stage 2 alone from the new row's initialisation was measured too
+        and dropped: with every frame late PA-MPJPE 38.7 -> 91.3 mm, skate 1.7 -> 7.7 mm/frame,
+        novel split: the paper's two stages are needed, docs/speed.md.)"""
         W = len(self.rows)
-        two = self.stage2 and self.foot_lock != "never"
+        two = self.stage2 and self.foot_lock != "never" and not late
         k = min(self.stage1_frames, W)
-        skip1, skip2 = late and self.behind == "stage2", late and self.behind == "stage1"
-        if (two or late) and W > k + 2 and not skip1:
+        if (two or late) and W > k + 2:
             s0 = W - k - 2                      # two held frames carry the smoothness terms
             xs, _ = S.solve(self.x[s0:], pb.rows(s0), 1, self.iterations, project=self._project_rows(s0),
                             free_from=2)
@@ -454,7 +454,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         else:
             x1 = None
         self._update_locks(row, (x1 if x1 is not None else self.x)[-1], cam)
-        if two and not skip2:
+        if two:
             pb = self._problem(cam, rel3d)
             x1 = self.x if x1 is None else x1
             if self.weights.sigma_pose1_m > 0:
@@ -467,14 +467,8 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
                 xs, _ = S.solve(x1[s0:], pb.rows(s0), 2, self.iterations2, project=self._project_rows(s0),
                                 free_from=2)
                 return np.concatenate([x1[:s0], xs]), 2
-        if late:                                # one solve: stage 1 on the newest frames
-            if x1 is not None and x1 is not self.x:
-                return x1, 1
-            if W > k + 2:
-                s0 = W - k - 2
-                xs, _ = S.solve(self.x[s0:], pb.rows(s0), 1, self.iterations, project=self._project_rows(s0),
-                                free_from=2)
-                return np.concatenate([self.x[:s0], xs]), 1
+        if late and x1 is not None:             # one solve: stage 1 on the newest frames
+            return x1, 1
         x, _ = S.solve(self.x, pb, 1, self.iterations, project=self._project)
         return x, 1
 

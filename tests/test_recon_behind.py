@@ -22,29 +22,24 @@ def _skate_mm(out) -> float:
 
 def test_every_frame_late_gets_one_solve_and_is_counted(walk):
     base = _run(ReconNode(), _frames(*walk))
-    node = ReconNode(behind="stage2", behind_ms=0)        # 0: every frame counts as late
-    late2 = _run(node, _frames(*walk))
-    assert node.counters["behind"] == len(base) == len(late2)
-    assert [g.frame for g in late2] == [g.frame for g in base]
-    ja, jb = (np.array([g["joints"] for g in o], np.float64) for o in (base, late2))
-    assert np.abs(ja - jb).max() > 1e-4                  # another solve, another result
-    assert _skate_mm(late2) < 2.0 and {g.meta["recon"]["stage"] for g in late2} >= {2}   # feet still planted
-    s1 = ReconNode(behind="stage1", behind_ms=0)
-    late1 = _run(s1, _frames(*walk))
-    assert s1.counters["behind"] == len(base)
-    assert {g.meta["recon"]["stage"] for g in late1[:-1]} == {1}   # (the flushed tail is labelled as emitted)
-    assert _skate_mm(late1) > 2 * _skate_mm(late2)       # without stage 2 the feet skate
+    node = ReconNode(behind="stage1", behind_ms=0)        # 0: every frame counts as late
+    late = _run(node, _frames(*walk))
+    assert node.counters["behind"] == len(base) == len(late)
+    assert [g.frame for g in late] == [g.frame for g in base]
+    assert {g.meta["recon"]["stage"] for g in late[:-1]} == {1}   # (the flushed tail is labelled as emitted)
+    assert {g.meta["recon"]["stage"] for g in base} == {1, 2}
+    assert _skate_mm(late) > 2 * _skate_mm(base)           # the cost: no foot locks on a late frame
 
 
 def test_only_live_frames_older_than_behind_ms_are_late(walk):
     frames = list(_frames(*walk))[:10]
-    node = ReconNode(behind="stage2", behind_ms=35.0)
+    node = ReconNode(behind="stage1", behind_ms=35.0)
     for i, f in enumerate(frames):
         age_ns = 100_000_000 if i % 2 else 1_000_000     # every other frame captured 100 ms ago
         f.hops = [("source.capture", time.monotonic_ns() - age_ns)]
         node.process(f)
     assert node.counters["behind"] == 5
-    replay = ReconNode(behind="stage2", behind_ms=0)
+    replay = ReconNode(behind="stage1", behind_ms=0)
     replay.fast = True                                   # a lossless replay (--fast): never late
     out = _run(replay, _frames(*walk))
     assert replay.counters["behind"] == 0
@@ -60,6 +55,6 @@ def test_behind_is_checked():
 def test_the_runtime_tells_a_stage_the_run_is_a_replay():
     from planted.stream.graphs import standard_graph
     from planted.stream.options import RunOptions
-    g = standard_graph("jsonl:x.jsonl", ["jsonl:y.jsonl"], {"recon": {"behind": "stage2"}})
+    g = standard_graph("jsonl:x.jsonl", ["jsonl:y.jsonl"], {"recon": {"behind": "stage1"}})
     assert g.nodes["recon"].build(RunOptions(fast=True)).fast
     assert not g.nodes["recon"].build(RunOptions(fast=False)).fast
