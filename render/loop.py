@@ -222,7 +222,18 @@ class RenderLoop(threading.Thread):
         except OSError as e:            # a sandbox without the call: render at the process's priority
             log.debug("render thread: cannot lower its priority (%s)", e)
 
+    @staticmethod
+    def name_native_thread(name: str = "render") -> None:
+        """The OS's name of this thread (Linux: /proc/.../task/TID/comm, 15 bytes), so per-thread
+        CPU (top -H, bench/live.py --threads) tells the render from the sink's other threads."""
+        try:
+            import ctypes
+            ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)      # PR_SET_NAME
+        except (OSError, AttributeError):
+            pass
+
     def run(self) -> None:
+        self.name_native_thread()
         self.lower_priority()
         try:
             scene = Scene(self.width, self.height)

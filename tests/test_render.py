@@ -358,6 +358,8 @@ def test_render_thread_and_its_rasteriser_threads_run_niced(sched_idle):
         assert loop.ready.wait(20) and loop.error is None
         assert _nice_of(loop.native_id) == 10
         assert _nice_of(threading.get_native_id()) == 0
+        with open(f"/proc/self/task/{loop.native_id}/comm") as fh:
+            assert fh.read().strip() == "render"             # its own name for per-thread CPU
         started = [int(t) for t in set(os.listdir("/proc/self/task")) - before]
         assert started and all(_nice_of(t) >= 10 for t in started)   # Mesa's disk-cache thread: 19
         idle = [_policy_of(t) == os.SCHED_IDLE for t in started]   # (Mesa's disk cache asks for SCHED_BATCH)
