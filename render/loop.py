@@ -229,7 +229,7 @@ class RenderLoop(threading.Thread):
         try:
             import ctypes
             ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)      # PR_SET_NAME
-        except (OSError, AttributeError):
+        except (OSError, AttributeError, TypeError):     # not Linux: the name stays the process's
             pass
 
     def run(self) -> None:
