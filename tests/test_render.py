@@ -352,19 +352,24 @@ def test_render_thread_and_its_rasteriser_threads_run_niced(sched_idle):
     by its GL context, yield the cores to the pipeline; the caller's thread keeps its priority."""
     from planted.render.loop import RenderLoop
     before = set(os.listdir("/proc/self/task"))
+    base = _nice_of(threading.get_native_id())      # a suite run under `nice` starts above 0
+    base_policy = _policy_of(threading.get_native_id())
     loop = RenderLoop(W, H, emit=lambda *_: None, nice=10, sched_idle=sched_idle)
     loop.start()
     try:
         assert loop.ready.wait(20) and loop.error is None
-        assert _nice_of(loop.native_id) == 10
-        assert _nice_of(threading.get_native_id()) == 0
+        assert _nice_of(loop.native_id) == max(10, base)
+        assert _nice_of(threading.get_native_id()) == base
         with open(f"/proc/self/task/{loop.native_id}/comm") as fh:
             assert fh.read().strip() == "render"             # its own name for per-thread CPU
         started = [int(t) for t in set(os.listdir("/proc/self/task")) - before]
-        assert started and all(_nice_of(t) >= 10 for t in started)   # Mesa's disk-cache thread: 19
+        assert started and all(_nice_of(t) >= max(10, base) for t in started)   # Mesa's disk-cache thread: 19
         idle = [_policy_of(t) == os.SCHED_IDLE for t in started]   # (Mesa's disk cache asks for SCHED_BATCH)
-        assert all(idle) if sched_idle else not any(idle), [(_policy_of(t), t) for t in started]
-        assert _policy_of(threading.get_native_id()) == os.SCHED_OTHER
+        if sched_idle:
+            assert all(idle), [(_policy_of(t), t) for t in started]
+        elif base_policy != os.SCHED_IDLE:
+            assert not any(idle), [(_policy_of(t), t) for t in started]
+        assert _policy_of(threading.get_native_id()) == base_policy
     finally:
         loop.stop()
 

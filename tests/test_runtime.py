@@ -159,9 +159,13 @@ def test_setup_failure_names_the_node(tmp_path):
         run_graph(g, mode="processes", fast=True)
 
 
-def test_node_exception_restarts_thread_and_loss_is_counted(tmp_path):
+@pytest.mark.parametrize("sleep_s", [0.0, 0.002])
+def test_node_exception_restarts_thread_and_loss_is_counted(tmp_path, sleep_s):
+    """sleep_s: a slow source, so the node's outputs before frame 30 reach the sink before it
+    crashes, and the restarted node's re-computed copies of them arrive as duplicates first
+    (the skipped frame must still be counted once, by the node that skipped it)."""
     g = from_dict({"nodes": {
-        "src": {"class": SRC, "params": {"n": 200}},
+        "src": {"class": SRC, "params": {"n": 200, "sleep_s": sleep_s}},
         "c": {"class": CRASH, "inputs": ["src"], "params": {"at": 30}},
         "out": {"class": SINK, "inputs": ["c"], "params": {"path": str(tmp_path / "o.jsonl")}}}})
     r = run_graph(g, mode="threads", fast=True)
@@ -169,7 +173,8 @@ def test_node_exception_restarts_thread_and_loss_is_counted(tmp_path):
     # the first restart retries frame 30 (it is re-sent); raising on it again, the node skips it
     assert r.exit_code == EXIT_LOST and r.nodes["c"]["restarts"] == 2
     assert 30 not in got and got == sorted(got)
-    assert len(got) + r.total("lost") == 200 and r.nodes["c"]["lost"] == 1
+    # counted once: by c, or (when c had sent nothing since its restart) by out at the gap
+    assert len(got) + r.total("lost") == 200 and r.total("lost") == 1, r.table()
     assert sum("boom at 30" in e for e in r.events) == 2
 
 
@@ -234,7 +239,59 @@ def test_slow_sink_keeps_its_heartbeat_through_a_batch(tmp_path):
     """Fast flow hands a node up to MAX_BATCH frames in one message; a slow process() (a
     lossless video sink on a loaded box) must still heartbeat between them, or the supervisor
     kills it as hung (the sports2d demo exited 4 that way)."""
-    g = replay_graph(tmp_path, n=80, sink_params={"delay_s": 0.02}, runtime={"heartbeat_timeout_s": 0.6})
+    # a full batch takes 64 x 40 ms = 2.6 s, twice the timeout; the timeout itself leaves a
+    # loaded box 1 s of slack over the 0.2 s heartbeat (0.6 s failed once under load 8)
+    g = replay_graph(tmp_path, n=80, sink_params={"delay_s": 0.04}, runtime={"heartbeat_timeout_s": 1.2})
     r = run_graph(g, mode="processes", fast=True)
     assert r.exit_code == EXIT_OK and r.nodes["out1"]["restarts"] == 0, r.table()
     assert len(lines(tmp_path / "out1.jsonl")) == 80
+
+
+def test_a_stall_names_each_waiting_node_with_its_counts(tmp_path, monkeypatch):
+    """Fast flow: nothing moving for STALL_S fails the run with one line that says, per
+    unfinished node, its state and counts (a stall on CI must be diagnosable from the log)."""
+    import planted.stream.supervisor as sup
+    monkeypatch.setattr(sup, "STALL_S", 0.5)
+    g = from_dict({"nodes": {
+        "src": {"class": SRC, "params": {"n": 2, "sleep_s": 1.5}},
+        "out": {"class": SINK, "inputs": ["src"], "params": {"path": str(tmp_path / "o.jsonl")}}}})
+    with pytest.raises(NodeFailed, match=r"no frame moved .* not finished: src \(running, epoch 0, "
+                                         r"restarts 0, in 0 out 0 .*; out \(running, .*in 0 out 0"):
+        run_graph(g, mode="threads", fast=True)
+
+
+def test_a_start_read_by_the_heartbeat_tick_still_starts_the_node():
+    """The node's heartbeat tick drains the control link; a START it read while the node
+    waited for it must still start the node (it was dropped: the node heartbeat on, never
+    started, and a CI run stalled with its inbox full)."""
+    import threading
+    import zmq
+    from planted.stream import control as C
+    from planted.stream.graphs import NodeSpec
+    from planted.stream.runtime import NodeRunner, Plan
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    router.bind("inproc://start-race-ctl")
+    spec = NodeSpec("out", SINK, {"path": "unused"}, ["src"])
+    runner = NodeRunner(Plan(spec=spec.to_dict(), inbox=None, consumers=[], ctl="inproc://start-race-ctl",
+                             fast=True, hwm=10), ctx)
+    runner.ctl = ctx.socket(zmq.DEALER)
+    runner.ctl.identity = C.identity("out", 0)
+    runner.ctl.connect("inproc://start-race-ctl")
+    try:
+        runner.send_ctl(C.HELLO, pid=0)
+        ident, _ = router.recv_multipart()
+        router.send_multipart([ident, C.pack(C.START)])
+        assert runner.ctl.poll(2000, zmq.POLLIN)
+        runner.tick(force=True)                      # the heartbeat reads the START first
+        started = threading.Event()
+        t = threading.Thread(target=lambda: (runner.wait_for(C.START), started.set()), daemon=True)
+        t.start()
+        assert started.wait(2.0), "the START read by the tick was lost"
+    finally:
+        if not started.is_set():                      # release the waiting thread
+            router.send_multipart([ident, C.pack(C.STOP)])
+            t.join(2.0)
+        runner.ctl.close(0)
+        router.close(0)
+        ctx.term()
