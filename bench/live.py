@@ -26,10 +26,10 @@ Per run:
   ms/frame   that CPU time per frame the VMC receiver got in the window (less load-dependent
              than the %: a starved source reads fewer frames)
   img/s      images the reader got per second over the same window (the preview as watched)
+  behind     frames recon gave one solve, not two, because they reached it late (its `behind`)
 and, below the table, where the latency goes: p50 of each step between consecutive hop
 stamps (a node's emit to the next node's emit = that hop + the next node's process()), from
 the VMC sink's latency_breakdown.
-  behind     frames recon gave one solve, not two, because they reached it late (its `behind`)
 --levers adds: the preview unwatched (no reader: on demand, it renders nothing), the preview
 as it was before (1280x720, every frame it can, not niced: on_demand=false nice=0
 sched_idle=false), niced only (no SCHED_IDLE), at 1280x720 (on demand, niced), capped at 15
