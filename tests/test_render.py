@@ -17,7 +17,7 @@ from planted.render.scene import FLIP_Y, FootTrails, Scene
 from planted.render.sinks import PreviewSink, RenderSink, VideoSink, has_display
 from tests.testpose import tpose_frame, walk_frames
 from planted.stream.errors import ConfigError
-from planted.stream.layout import FOOT_POINT_INDEX, K25
+from planted.stream.layout import FOOT_POINT_INDEX, INDEX, K25
 from planted.stream.messages import Frame
 from tests.conftest import requires
 
@@ -304,27 +304,82 @@ def test_hud_says_no_rate_before_there_is_one():
     assert "render  30.0 fps" in overlay_lines(f, {"render_fps": 30.0, "input_fps": 0.0})[1]
 
 
-def _nice_of(tid: int) -> int:
+@pytest.mark.parametrize("size", [(960, 540), (640, 360), (1280, 720)])
+def test_hud_leaves_the_framed_head_free(size):
+    """The HUD wraps into a column on the left (HUD_WIDTH of the image): a person framed by
+    the camera, the centre of the image, keeps their head clear of it at every preview size."""
+    from planted.render.loop import RenderLoop
+    from planted.render.overlay import FONT, HUD_WIDTH, overlay_lines, wrap
+    w, h = size
+    f = tpose_frame()
+    f.hops = [("source.capture", 0), ("source", 15_000_000), ("cleanup", 17_000_000),
+              ("contacts", 18_500_000), ("recon", 25_000_000)]
+    loop = RenderLoop(w, h, emit=lambda *_: None)
+    scene = Scene(w, h)
+    try:
+        for _ in range(3):
+            loop.camera.frame(f["joints"].astype(float), f["joints"][8].astype(float))
+        img = loop.draw(scene, f, True)
+    finally:
+        scene.release()
+    scale = max(0.42, 0.5 * h / 720)
+    lines = wrap(overlay_lines(f, {"render_fps": 29.97, "input_fps": 29.97, "dropped": 123, "what": "joints"}),
+                 scale, int(HUD_WIDTH * w))
+    widths = [cv2.getTextSize(t, FONT, scale, 1)[0][0] for t in lines]
+    assert max(widths) <= HUD_WIDTH * w and any("latency" in t for t in lines)
+    box_w, box_h = max(widths) + 20, 8 + int(22 * scale / 0.5) * len(lines)
+    head = project(f["joints"][[INDEX["Nose"], INDEX["Neck"]]].astype(float), loop.camera.view_proj(w, h), w, h)
+    assert ((head[:, 0] > box_w) | (head[:, 1] > box_h)).all(), (head, box_w, box_h)
+    assert img[box_h + 4:, :box_w].mean() > 0                  # the scene is drawn beside it
+
+
+def _stat_of(tid: int) -> list[str]:
     with open(f"/proc/self/task/{tid}/stat") as fh:
-        return int(fh.read().rsplit(")", 1)[1].split()[16])      # field 19: nice
+        return fh.read().rsplit(")", 1)[1].split()            # from field 3 (state) on
 
 
-def test_render_thread_and_its_rasteriser_threads_run_niced():
-    """nice=10: the render thread (and llvmpipe's threads, started by its GL context) yield
-    the cores to the pipeline; the caller's thread keeps its priority."""
+def _nice_of(tid: int) -> int:
+    return int(_stat_of(tid)[16])                              # field 19: nice
+
+
+def _policy_of(tid: int) -> int:
+    return int(_stat_of(tid)[38])                              # field 41: scheduling policy
+
+
+@pytest.mark.parametrize("sched_idle", [False, True])
+def test_render_thread_and_its_rasteriser_threads_run_niced(sched_idle):
+    """nice=10 (and SCHED_IDLE when asked): the render thread and llvmpipe's threads, started
+    by its GL context, yield the cores to the pipeline; the caller's thread keeps its priority."""
     from planted.render.loop import RenderLoop
     before = set(os.listdir("/proc/self/task"))
     base = _nice_of(threading.get_native_id())      # a suite run under `nice` starts above 0
-    loop = RenderLoop(W, H, emit=lambda *_: None, nice=10)
+    base_policy = _policy_of(threading.get_native_id())
+    loop = RenderLoop(W, H, emit=lambda *_: None, nice=10, sched_idle=sched_idle)
     loop.start()
     try:
         assert loop.ready.wait(20) and loop.error is None
         assert _nice_of(loop.native_id) == max(10, base)
         assert _nice_of(threading.get_native_id()) == base
+        with open(f"/proc/self/task/{loop.native_id}/comm") as fh:
+            assert fh.read().strip() == "render"             # its own name for per-thread CPU
         started = [int(t) for t in set(os.listdir("/proc/self/task")) - before]
         assert started and all(_nice_of(t) >= max(10, base) for t in started)   # Mesa's disk-cache thread: 19
+        idle = [_policy_of(t) == os.SCHED_IDLE for t in started]   # (Mesa's disk cache asks for SCHED_BATCH)
+        if sched_idle:
+            assert all(idle), [(_policy_of(t), t) for t in started]
+        elif base_policy != os.SCHED_IDLE:
+            assert not any(idle), [(_policy_of(t), t) for t in started]
+        assert _policy_of(threading.get_native_id()) == base_policy
     finally:
         loop.stop()
+
+
+def test_preview_sinks_render_at_idle_priority_by_default():
+    """The web and window previews ask for SCHED_IDLE (their nice alone would order threads
+    only within the sink's process, docs/preview.md); the video file keeps the pipeline's."""
+    from planted.render.web import WebSink
+    assert WebSink(port=0).sched_idle and PreviewSink(640, 360).sched_idle
+    assert not VideoSink("x.mp4").sched_idle
 
 
 def test_render_sink_nice_is_checked():
