@@ -105,6 +105,7 @@ class InputMixin:
         proj = np.c_[fx * obs3[:, 0] / z + cx, fy * obs3[:, 1] / z + cy]          # (J, 2) px
         height_px = np.ptp(uv[conf > 0, 1])
         obs3, out = obs3.copy(), m3.copy()
+        swapped = []
         for left, right in _LIMB_PAIRS:
             ok = seen[left] & seen[right]
             if ok.sum() < 2:
@@ -113,13 +114,14 @@ class InputMixin:
             kept = np.median(np.r_[np.linalg.norm(proj[l] - uv[l], axis=1), np.linalg.norm(proj[r] - uv[r], axis=1)])
             swap = np.median(np.r_[np.linalg.norm(proj[l] - uv[r], axis=1), np.linalg.norm(proj[r] - uv[l], axis=1)])
             if kept > share * height_px and swap < 0.5 * kept:
-                # read mirrored (facing the other way): labels swapped back, depth about the root reflected
                 both_sides, mirrored = np.r_[left, right], np.r_[right, left]
                 obs3[both_sides] = obs3[mirrored]
-                obs3[both_sides, 2] = 2 * obs3[sk.ROOT, 2] - obs3[both_sides, 2]
                 out[both_sides] = m3[mirrored]
                 proj[both_sides] = proj[mirrored]
+                swapped.append(both_sides)
                 self.counters["limb_3d_swapped"] += 1
+        if swapped:
+            self._reflect_swapped(obs3, out, swapped)
         err = np.linalg.norm(proj - uv, axis=1)
         for limb in _LIMBS_3D:
             both = seen[limb] & out[limb]
@@ -127,6 +129,31 @@ class InputMixin:
                 out[limb] = False
                 self.counters["limb_3d_gated"] += 1
         return obs3, out
+
+    @staticmethod
+    def _reflect_swapped(obs3, m3, swapped: list) -> None:
+        """Limb pairs swapped back by _gate_3d (rows `swapped`, each (2n,) left then right),
+        their depth reflected about the root where the body was read facing the other way.
+        Both pairs swapped: the 3D read the whole body mirrored, reflected. One pair swapped
+        (the other kept, e.g. the clean-up's own 3D guard swapped the arms but not the legs):
+        reflected only if that turns its axis (left minus right, the hips' or the shoulders')
+        nearer the other pair's, as a pelvis and a thorax face the same way. Reflected
+        regardless, a leg pair swapped back beside arms that were not read mirrored faced
+        the other way from them (real take cam02, frames 46-64: PA-MPJPE of the gated 3D
+        155-165 mm reflected, 110-135 not). obs3 (J, 3), m3 (J,) changed in place."""
+        if len(swapped) == len(_LIMB_PAIRS):
+            for rows in swapped:
+                obs3[rows, 2] = 2 * obs3[sk.ROOT, 2] - obs3[rows, 2]
+            return
+        rows = swapped[0]
+        other = next(np.r_[l, r] for l, r in _LIMB_PAIRS if not np.array_equal(np.r_[l, r], rows))
+        (a, b), (c, d) = (rows[0], rows[len(rows) // 2]), (other[0], other[len(other) // 2])
+        if not (m3[[a, b, c, d]].all() and m3[sk.ROOT]):
+            return
+        axis, ref = obs3[a] - obs3[b], obs3[c] - obs3[d]
+        flip = np.array([1.0, 1.0, -1.0])
+        if (axis * flip) @ ref > axis @ ref:
+            obs3[rows, 2] = 2 * obs3[sk.ROOT, 2] - obs3[rows, 2]
 
     def _calib_for(self, f: Frame):
         """The calibration (recon option `calibration`) for this frame's image size."""

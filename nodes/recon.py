@@ -60,10 +60,13 @@ _FEET_LR = np.array([[INDEX[s + n] for n in ("Heel", "BigToe", "SmallToe")] for 
 # look-ahead) and a reconstruction that emits frame t - 12 from a 24-frame window (0.4 s
 # at 30 fps; docs/recon.md measures lags 6, 12, 20).
 # A given floor sizes the body (ReconNode._size_from_floor): the median of the last
-# SIZE_SAMPLES implied sizes, first from SIZE_MIN of them at once, then by at most SIZE_STEP a frame
-# (SIZE_MIN 8 / 30 on the real take's video K+floor, live: foot height 16.4 / 18.2 mm, PA 81.8
-# both; on a synthetic run the first 8 came from its first stance: scale 1.15 against 1.04).
-SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 30, 0.002
+# SIZE_SAMPLES implied sizes, first from SIZE_MIN of them at once, then by at most SIZE_STEP a frame.
+# Until then the lift alone holds the feet of a wrongly sized body on the floor, off its 2D: a
+# run (test split, 90 frames, 3D 10 % small) collects 30 samples only by frame 39. SIZE_MIN 30 /
+# 10 with the lift restarted when sized: foot height 27.5 / 21.3 mm, 2D 5.31 / 4.64 px (the
+# floor estimated: 27.0 / 4.94); real take video K+floor live 22.7 / 21.0 mm, 36.1 / 34.5 px
+# (docs/eval-real.md). The old note: 8 points taken from a run's first stance sized it 1.15.
+SIZE_SAMPLES, SIZE_MIN, SIZE_STEP = 120, 10, 0.002
 # Where a given floor puts the foot points in contact (the lift, the size). Physically about
 # 2 cm (the median height of a BODY_25 foot point in contact on the mocap, 10-90 %: 0.5-3.2
 # cm); measured, live foot height |error| on a given floor, 0 / 1 / 2 cm: real take (video
@@ -392,6 +395,10 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         target = float(np.median(self.size_samples))
         g = self.lengths.gain
         new = target if not self.sized else g + float(np.clip(target - g, -SIZE_STEP, SIZE_STEP))
+        if not self.sized and self.lift is not None:
+            # the lift held the feet of the body at its wrong size on the floor; sized, they stand
+            # on it (GIVEN_FOOT_M above): the lift starts again from there
+            self.lift.reset()
         self.sized = True
         q = new / g
         if q == 1.0:

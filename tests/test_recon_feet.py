@@ -104,12 +104,11 @@ def test_a_given_floor_sizes_a_small_body(run_scores):
     (0.93 without the floor), feet lower, 2D and skate no worse, the pose the same."""
     est, given = run_scores["small"], run_scores["small, given"]
     assert est["scale"] < 0.95 and abs(given["scale"] - 1.0) < min(0.05, 0.7 * abs(est["scale"] - 1.0)), (est, given)
-    # Feet and 2D no worse within 1 mm / 0.5 px, not better: after the merge with the first
-    # frame's translation fit (nodes/_recon_init) the estimated floor's feet came to 27.0 mm and
-    # 4.94 px, the given floor's 27.5 mm and 5.31 px (sigma_pose1_m, lock_onset, prob_span: no
-    # part of it). An open regression of "a given floor helps" on this run (docs/recon.md).
-    assert given["foot_h"] < est["foot_h"] + 0.001 and given["px"] <= est["px"] + 0.5, (est, given)
-    assert given["skate"] <= est["skate"] + 0.0003 and abs(given["pa"] - est["pa"]) < 0.0005, (est, given)
+    # Feet and 2D better (27.0 -> 21.3 mm, 4.94 -> 4.64 px): the body is sized from 10 foot points
+    # and the lift restarts once it is (ReconNode._size_from_floor). With 30 points and the lift
+    # kept, the body stayed unsized until frame 39 and lifted off its 2D: 27.5 mm, 5.31 px.
+    assert given["foot_h"] < est["foot_h"] - 0.003 and given["px"] < est["px"] - 0.1, (est, given)
+    assert given["skate"] <= est["skate"] and abs(given["pa"] - est["pa"]) < 0.0005, (est, given)
 
 
 def test_intrinsics_help(run_scores):

@@ -54,3 +54,28 @@ def test_a_limb_whose_3d_is_far_from_its_2d_is_dropped():
     obs, m3 = node._gate_3d(uv, conf, bad, seen, CAM)
     assert not m3[arm].any() and m3[seen & ~np.isin(np.arange(sk.J), arm)].all()
     assert node.counters["limb_3d_gated"] == 1
+
+
+def test_a_limb_pair_swapped_beside_one_kept_is_not_reflected_against_it():
+    """The body turned 35 degrees (hips and shoulders have depth across them), its legs' 3D
+    labels swapped but not reflected (the clean-up's own 3D guard swapped the arms and not the
+    legs: real take cam02): swapped back, the legs face the way the arms do; reflecting them
+    about the root would turn the pelvis away from the thorax (the gated 3D 155-165 mm
+    PA-MPJPE there, 110-135 not reflected)."""
+    p, _, conf, seen = _body()
+    c, s = np.cos(np.radians(35)), np.sin(np.radians(35))
+    root = p[sk.ROOT].copy()
+    p = (p - root) @ np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]) + root      # turned about the vertical
+    uv = np.c_[CAM[0] * p[:, 0] / p[:, 2] + CAM[2], CAM[1] * p[:, 1] / p[:, 2] + CAM[3]]
+    legs = np.r_[_LIMBS_3D[0], _LIMBS_3D[2]]
+    swapped = p.copy()
+    swapped[legs] = p[np.r_[_LIMBS_3D[2], _LIMBS_3D[0]]]
+    node = ReconNode()
+    obs, m3 = node._gate_3d(uv, conf, swapped, seen, CAM)
+    assert node.counters["limb_3d_swapped"] == 1
+    assert np.allclose(obs[seen], p[seen], atol=1e-9), np.abs(obs - p)[seen].max()
+    # the same legs read facing the other way (reflected too) are reflected back
+    facing = swapped.copy()
+    facing[legs, 2] = 2 * p[sk.ROOT, 2] - facing[legs, 2]
+    obs, _ = ReconNode()._gate_3d(uv, conf, facing, seen, CAM)
+    assert np.allclose(obs[seen], p[seen], atol=1e-9)
