@@ -22,6 +22,7 @@ _LIMBS_3D = tuple(np.array([INDEX[side + j] for j in joints]) for side in "LR" f
 # calibration: 2 % typically, 4 % at the 99th percentile; a leg read mirrored in 3D but not
 # in 2D (cam02, frames 45-75): 33 %.
 _LIMB_PAIRS = ((_LIMBS_3D[0], _LIMBS_3D[2]), (_LIMBS_3D[1], _LIMBS_3D[3]))     # (left, right) legs, arms
+_FACE = np.array([INDEX[n] for n in ("Nose", "LEye", "REye", "LEar", "REar")])
 
 
 class InputMixin:
@@ -122,6 +123,7 @@ class InputMixin:
                 self.counters["limb_3d_swapped"] += 1
         if swapped:
             self._reflect_swapped(obs3, out, swapped)
+        self._face_forward(obs3, out)
         err = np.linalg.norm(proj - uv, axis=1)
         for limb in _LIMBS_3D:
             both = seen[limb] & out[limb]
@@ -154,6 +156,25 @@ class InputMixin:
         flip = np.array([1.0, 1.0, -1.0])
         if (axis * flip) @ ref > axis @ ref:
             obs3[rows, 2] = 2 * obs3[sk.ROOT, 2] - obs3[rows, 2]
+
+    def _face_forward(self, obs3, m3) -> None:
+        """A face read behind the chest (the nose more than 5 cm behind the neck along the
+        thorax's forward, (LShoulder - RShoulder) x (Neck - MidHip)) is reflected through the
+        neck's frontal plane: a head does not look backwards over its shoulders. After a
+        mirrored reading whose arms were swapped back and its face not (real take cam02,
+        frames 59-64: the nose 310-320 mm off), the window's head turned to face backwards and
+        stayed so for 15 frames. obs3 (J, 3), m3 (J,) changed in place."""
+        need = [INDEX[n] for n in ("LShoulder", "RShoulder", "Neck", "Nose")] + [sk.ROOT]
+        if not m3[need].all():
+            return
+        fwd = np.cross(obs3[INDEX["LShoulder"]] - obs3[INDEX["RShoulder"]], obs3[INDEX["Neck"]] - obs3[sk.ROOT])
+        fwd /= max(np.linalg.norm(fwd), 1e-9)
+        neck = obs3[INDEX["Neck"]]
+        if (obs3[INDEX["Nose"]] - neck) @ fwd > -0.05:
+            return
+        face = _FACE[m3[_FACE]]
+        obs3[face] -= 2 * ((obs3[face] - neck) @ fwd)[:, None] * fwd
+        self.counters["face_3d_reflected"] += 1
 
     def _calib_for(self, f: Frame):
         """The calibration (recon option `calibration`) for this frame's image size."""

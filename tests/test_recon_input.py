@@ -79,3 +79,22 @@ def test_a_limb_pair_swapped_beside_one_kept_is_not_reflected_against_it():
     facing[legs, 2] = 2 * p[sk.ROOT, 2] - facing[legs, 2]
     obs, _ = ReconNode()._gate_3d(uv, conf, facing, seen, CAM)
     assert np.allclose(obs[seen], p[seen], atol=1e-9)
+
+
+def test_a_face_read_behind_the_chest_is_turned_to_the_front():
+    """The 3D nose 10 cm behind the neck of a body facing the camera (a mirrored reading's face
+    beside arms swapped back: real take cam02) is reflected through the neck's frontal plane;
+    a face in front of the chest is kept as it is."""
+    p, uv, conf, seen = _body()
+    face = [INDEX[n] for n in ("Nose", "LEye", "REye", "LEar", "REar")]
+    p[face] += [0.0, 0.0, -0.1]                        # the face 10 cm in front (towards the camera)
+    uv = np.c_[CAM[0] * p[:, 0] / p[:, 2] + CAM[2], CAM[1] * p[:, 1] / p[:, 2] + CAM[3]]
+    node = ReconNode()
+    obs, _ = node._gate_3d(uv, conf, p.copy(), seen, CAM)
+    assert np.array_equal(obs, p) and node.counters["face_3d_reflected"] == 0
+    behind = p.copy()
+    neck_z = p[INDEX["Neck"], 2]
+    behind[face, 2] = 2 * neck_z - p[face, 2]          # the same face behind the neck
+    obs, _ = node._gate_3d(uv, conf, behind, seen, CAM)
+    assert node.counters["face_3d_reflected"] == 1
+    assert np.allclose(obs[face], p[face], atol=1e-9)
