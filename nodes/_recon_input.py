@@ -22,7 +22,7 @@ _LIMBS_3D = tuple(np.array([INDEX[side + j] for j in joints]) for side in "LR" f
 # calibration: 2 % typically, 4 % at the 99th percentile; a leg read mirrored in 3D but not
 # in 2D (cam02, frames 45-75): 33 %.
 _LIMB_PAIRS = ((_LIMBS_3D[0], _LIMBS_3D[2]), (_LIMBS_3D[1], _LIMBS_3D[3]))     # (left, right) legs, arms
-
+_FACE = np.array([INDEX[n] for n in ("Nose", "LEye", "REye", "LEar", "REar")])
 
 
 def _dist_px(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -40,6 +40,7 @@ def _median(v: np.ndarray) -> float:
         return np.nan
     h = n // 2
     return s[h] if n % 2 else (s[h - 1] + s[h]) / 2
+
 
 class InputMixin:
     """Methods of ReconNode (nodes/recon.py) that read its input."""
@@ -124,6 +125,7 @@ class InputMixin:
         proj[:, 1] = fy * obs3[:, 1] / z + cy
         height_px = np.ptp(uv[conf > 0, 1])
         obs3, out = obs3.copy(), m3.copy()
+        swapped = []
         for left, right in _LIMB_PAIRS:
             ok = seen[left] & seen[right]
             if ok.sum() < 2:
@@ -132,13 +134,15 @@ class InputMixin:
             kept = _median(_dist_px(proj[np.r_[l, r]], uv[np.r_[l, r]]))
             swap = _median(_dist_px(proj[np.r_[l, r]], uv[np.r_[r, l]]))
             if kept > share * height_px and swap < 0.5 * kept:
-                # read mirrored (facing the other way): labels swapped back, depth about the root reflected
                 both_sides, mirrored = np.r_[left, right], np.r_[right, left]
                 obs3[both_sides] = obs3[mirrored]
-                obs3[both_sides, 2] = 2 * obs3[sk.ROOT, 2] - obs3[both_sides, 2]
                 out[both_sides] = m3[mirrored]
                 proj[both_sides] = proj[mirrored]
+                swapped.append(both_sides)
                 self.counters["limb_3d_swapped"] += 1
+        if swapped:
+            self._reflect_swapped(obs3, out, swapped)
+        self._face_forward(obs3, out)
         err = _dist_px(proj, uv)
         for limb in _LIMBS_3D:
             both = seen[limb] & out[limb]
@@ -146,6 +150,50 @@ class InputMixin:
                 out[limb] = False
                 self.counters["limb_3d_gated"] += 1
         return obs3, out
+
+    @staticmethod
+    def _reflect_swapped(obs3, m3, swapped: list) -> None:
+        """Limb pairs swapped back by _gate_3d (rows `swapped`, each (2n,) left then right),
+        their depth reflected about the root where the body was read facing the other way.
+        Both pairs swapped: the 3D read the whole body mirrored, reflected. One pair swapped
+        (the other kept, e.g. the clean-up's own 3D guard swapped the arms but not the legs):
+        reflected only if that turns its axis (left minus right, the hips' or the shoulders')
+        nearer the other pair's, as a pelvis and a thorax face the same way. Reflected
+        regardless, a leg pair swapped back beside arms that were not read mirrored faced
+        the other way from them (real take cam02, frames 46-64: PA-MPJPE of the gated 3D
+        155-165 mm reflected, 110-135 not). obs3 (J, 3), m3 (J,) changed in place."""
+        if len(swapped) == len(_LIMB_PAIRS):
+            for rows in swapped:
+                obs3[rows, 2] = 2 * obs3[sk.ROOT, 2] - obs3[rows, 2]
+            return
+        rows = swapped[0]
+        other = next(np.r_[l, r] for l, r in _LIMB_PAIRS if not np.array_equal(np.r_[l, r], rows))
+        (a, b), (c, d) = (rows[0], rows[len(rows) // 2]), (other[0], other[len(other) // 2])
+        if not (m3[[a, b, c, d]].all() and m3[sk.ROOT]):
+            return
+        axis, ref = obs3[a] - obs3[b], obs3[c] - obs3[d]
+        flip = np.array([1.0, 1.0, -1.0])
+        if (axis * flip) @ ref > axis @ ref:
+            obs3[rows, 2] = 2 * obs3[sk.ROOT, 2] - obs3[rows, 2]
+
+    def _face_forward(self, obs3, m3) -> None:
+        """A face read behind the chest (the nose more than 5 cm behind the neck along the
+        thorax's forward, (LShoulder - RShoulder) x (Neck - MidHip)) is reflected through the
+        neck's frontal plane: a head does not look backwards over its shoulders. After a
+        mirrored reading whose arms were swapped back and its face not (real take cam02,
+        frames 59-64: the nose 310-320 mm off), the window's head turned to face backwards and
+        stayed so for 15 frames. obs3 (J, 3), m3 (J,) changed in place."""
+        need = [INDEX[n] for n in ("LShoulder", "RShoulder", "Neck", "Nose")] + [sk.ROOT]
+        if not m3[need].all():
+            return
+        fwd = np.cross(obs3[INDEX["LShoulder"]] - obs3[INDEX["RShoulder"]], obs3[INDEX["Neck"]] - obs3[sk.ROOT])
+        fwd /= max(np.linalg.norm(fwd), 1e-9)
+        neck = obs3[INDEX["Neck"]]
+        if (obs3[INDEX["Nose"]] - neck) @ fwd > -0.05:
+            return
+        face = _FACE[m3[_FACE]]
+        obs3[face] -= 2 * ((obs3[face] - neck) @ fwd)[:, None] * fwd
+        self.counters["face_3d_reflected"] += 1
 
     def _calib_for(self, f: Frame):
         """The calibration (recon option `calibration`) for this frame's image size."""

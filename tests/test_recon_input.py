@@ -66,3 +66,47 @@ def test_the_limb_gates_median_and_distances_are_numpys():
             a, b = rng.normal(size=(n, 2)) * 300, rng.normal(size=(n, 2)) * 300
             assert np.array_equal(_dist_px(a, b), np.linalg.norm(a - b, axis=1))
     assert np.isnan(_median(np.array([1.0, np.nan, 2.0])))
+
+
+def test_a_limb_pair_swapped_beside_one_kept_is_not_reflected_against_it():
+    """The body turned 35 degrees (hips and shoulders have depth across them), its legs' 3D
+    labels swapped but not reflected (the clean-up's own 3D guard swapped the arms and not the
+    legs: real take cam02): swapped back, the legs face the way the arms do; reflecting them
+    about the root would turn the pelvis away from the thorax (the gated 3D 155-165 mm
+    PA-MPJPE there, 110-135 not reflected)."""
+    p, _, conf, seen = _body()
+    c, s = np.cos(np.radians(35)), np.sin(np.radians(35))
+    root = p[sk.ROOT].copy()
+    p = (p - root) @ np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]) + root      # turned about the vertical
+    uv = np.c_[CAM[0] * p[:, 0] / p[:, 2] + CAM[2], CAM[1] * p[:, 1] / p[:, 2] + CAM[3]]
+    legs = np.r_[_LIMBS_3D[0], _LIMBS_3D[2]]
+    swapped = p.copy()
+    swapped[legs] = p[np.r_[_LIMBS_3D[2], _LIMBS_3D[0]]]
+    node = ReconNode()
+    obs, m3 = node._gate_3d(uv, conf, swapped, seen, CAM)
+    assert node.counters["limb_3d_swapped"] == 1
+    assert np.allclose(obs[seen], p[seen], atol=1e-9), np.abs(obs - p)[seen].max()
+    # the same legs read facing the other way (reflected too) are reflected back
+    facing = swapped.copy()
+    facing[legs, 2] = 2 * p[sk.ROOT, 2] - facing[legs, 2]
+    obs, _ = ReconNode()._gate_3d(uv, conf, facing, seen, CAM)
+    assert np.allclose(obs[seen], p[seen], atol=1e-9)
+
+
+def test_a_face_read_behind_the_chest_is_turned_to_the_front():
+    """The 3D nose 10 cm behind the neck of a body facing the camera (a mirrored reading's face
+    beside arms swapped back: real take cam02) is reflected through the neck's frontal plane;
+    a face in front of the chest is kept as it is."""
+    p, uv, conf, seen = _body()
+    face = [INDEX[n] for n in ("Nose", "LEye", "REye", "LEar", "REar")]
+    p[face] += [0.0, 0.0, -0.1]                        # the face 10 cm in front (towards the camera)
+    uv = np.c_[CAM[0] * p[:, 0] / p[:, 2] + CAM[2], CAM[1] * p[:, 1] / p[:, 2] + CAM[3]]
+    node = ReconNode()
+    obs, _ = node._gate_3d(uv, conf, p.copy(), seen, CAM)
+    assert np.array_equal(obs, p) and node.counters["face_3d_reflected"] == 0
+    behind = p.copy()
+    neck_z = p[INDEX["Neck"], 2]
+    behind[face, 2] = 2 * neck_z - p[face, 2]          # the same face behind the neck
+    obs, _ = node._gate_3d(uv, conf, behind, seen, CAM)
+    assert node.counters["face_3d_reflected"] == 1
+    assert np.allclose(obs[face], p[face], atol=1e-9)
