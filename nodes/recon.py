@@ -346,9 +346,13 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             if len(self.rows) == 1:
                 self.floor.bootstrap(x_new[FOOT_POINT_INDEX], up)
             self.floor.update_prior(up)
-        prev = self.rows[-2] if len(self.rows) > 1 else None
+        # The world frame turns about a planted foot of the frame emitted last (t - 1 - lag):
+        # with a lag the newest frame's foot is not the one shown, and turning about it slid the
+        # shown planted foot (replay dash skate test 9.6 -> 2.4 mm/frame, docs/recon.md).
+        k = len(self.rows) - 2 - self.lag
+        prev = self.rows[k] if k >= 0 else None
         planted = None if prev is None else prev.lock >= 1.0
-        self.floor.step(self.x[-2, FOOT_POINT_INDEX[planted]].mean(0) if planted is not None and planted.any() else None,
+        self.floor.step(self.x[k, FOOT_POINT_INDEX[planted]].mean(0) if planted is not None and planted.any() else None,
                         frame.t_ns)
         pb = self._problem(cam_used, rel3d)
         x, stage = self._solve(pb, row, cam_used, rel3d)

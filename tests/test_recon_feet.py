@@ -222,3 +222,16 @@ def test_replay_holds_a_dash_from_the_onset():
     off = _score(obs, E.run_recon(obs, clean[0], clean[1], centred, variant="centred", lock_onset=False, **replay))
     on = _score(obs, E.run_recon(obs, clean[0], clean[1], centred, variant="centred", **replay))
     assert on["skate"] < 0.6 * off["skate"] and on["pa"] < off["pa"] + 0.001, (off, on)
+
+
+def test_replay_turns_the_world_about_the_shown_planted_foot():
+    """With a lag the world frame must turn about a planted foot of the frame emitted last, not
+    of the newest frame (12 frames later, elsewhere on the path): turning about the newest one
+    slid the shown planted foot while the young floor settled. On this dash (test split, 99
+    frames) replay skated 14.9 mm/frame against live's 6.7 so; now 4.2."""
+    from planted.nodes.recon import QUALITY
+    obs, clean = _take("dash", 99)
+    live = _score(obs, E.run_recon(obs, clean[0], clean[1], E.run_contacts(obs, clean[0], clean[1])))
+    replay = _score(obs, E.run_recon(obs, clean[0], clean[1], E.run_contacts(obs, clean[0], clean[1], "centred"),
+                                     variant="centred", **QUALITY["replay"]["recon"]))
+    assert replay["skate"] < 0.8 * live["skate"] and replay["pa"] < live["pa"], (live, replay)
