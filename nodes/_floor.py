@@ -15,7 +15,11 @@ Sources (reported in messages as meta["floor"]["source"]):
   default   before any fit: the floor under the lowest foot point, normal along the body's
             mean spine direction (`bootstrap`); no floor terms are used then
 The fit is iteratively reweighted (Huber) least squares on the newest `buffer` contact points,
-refitted every `refit_frames` frames: the first fit replaces the bootstrap guess, the next
+first from `min_points` (8: two or three stances) and, while young (`young_s` after the first
+fit), refitted on every frame that brings contact points, then every `refit_frames` frames: a
+dash's stances are 2-3 frames in 10, and with 20 points and a refit every 10 contact frames its
+first fit came 20-50 frames in, the body-up prior 8-21 degrees off until then (the fit along
+its path: 1-6). Young, every fit replaces the estimate; after that the next
 `tilt_refits - 1` are blended in at `rate`; then the tilt is held (turning the world frame
 would move every planted foot) and only the height keeps being refined, until `hold_s`
 seconds after the first fit, when everything is held. With too little spread (one foot
@@ -92,22 +96,30 @@ class FootLift:
     `rate` per frame and at most `max_step_m` (the fitted floor passes through the foot points
     in contact, and the floor terms hold them at 0 too; the mocap's are 0-1 cm above its floor).
     Measured (docs/recon.md): rate 0.5 and 3 cm against 0.7 and 5 cm, 1.0 and 10 cm: the
-    faster ones hardly lower the foot height further and bob the body more.
+    faster ones hardly lower the foot height further and bob the body more. While the floor
+    is young (`update(..., young=True)`: before the first fit and 2 s after it, the world frame
+    still turning towards the fits) the offset moves at `young_rate`, at most `young_max_step_m`:
+    a dash's stances, 2-3 frames each, come 0.1-0.2 m apart in height on a floor not settled yet
+    (dash foot height 33 / 19 -> 27 / 16 mm novel / test, root vertical acceleration error
+    +0.3 mm/frame^2 pooled; 1.0 and 10 cm: 19 / 17 mm, +0.9 to +1.3).
     """
 
-    def __init__(self, rate: float = 0.5, max_step_m: float = 0.03, max_lift_m: float = 1.0):
+    def __init__(self, rate: float = 0.5, max_step_m: float = 0.03, max_lift_m: float = 1.0,
+                 young_rate: float = 0.7, young_max_step_m: float = 0.05):
         self.rate, self.max_step_m, self.max_lift_m = rate, max_step_m, max_lift_m
+        self.young_rate, self.young_max_step_m = young_rate, young_max_step_m
         self.reset()
 
     def reset(self) -> None:
         self.value_m = 0.0
 
-    def update(self, heights_m: np.ndarray) -> float:
+    def update(self, heights_m: np.ndarray, young: bool = False) -> float:
         h = np.asarray(heights_m, np.float64)
         h = h[np.isfinite(h)]
         if len(h):
+            rate, max_step = (self.young_rate, self.young_max_step_m) if young else (self.rate, self.max_step_m)
             target = float(np.clip(np.median(h), -self.max_lift_m, self.max_lift_m))
-            step = np.clip(self.rate * (target - self.value_m), -self.max_step_m, self.max_step_m)
+            step = np.clip(rate * (target - self.value_m), -max_step, max_step)
             self.value_m += float(step)
         return self.value_m
 
@@ -115,9 +127,9 @@ class FootLift:
 class FloorEstimate:
     def __init__(self, camera_height_m: float | None = None, camera_pitch_deg: float | None = None,
                  default_height_m: float = 1.2, buffer: int = 400, refit_frames: int = 10,
-                 rate: float = 0.2, hold_s: float = 20.0, min_points: int = 20, tilt_refits: int = 3,
+                 rate: float = 0.2, hold_s: float = 20.0, min_points: int = 8, tilt_refits: int = 3,
                  max_turn_rad: float = 1e-3, max_lift_m: float = 0.0015, young_s: float = 2.0,
-                 young_turn_rad: float = 0.03, young_lift_m: float = 0.03, young_refit_frames: int = 10,
+                 young_turn_rad: float = 0.03, young_lift_m: float = 0.03, young_refit_frames: int = 1,
                  min_spread_m: float = 0.15, camera_roll_deg: float | None = None):
         self.min_spread_m = min_spread_m
         self.given = camera_height_m is not None

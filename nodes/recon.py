@@ -204,6 +204,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         self.blocked = np.zeros(4, int)
         self.frames_seen = 0
         self.last_t = None
+        self.start_ns = None                        # the first frame since the (re)start
         self.use_floor = False                      # floor terms in the current window problem
         if getattr(self, "lift", None) is not None:
             self.lift.reset()
@@ -313,6 +314,7 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             self.size_samples, self.sized = [], False
         self.last_track = track if track >= 0 else self.last_track
         self.last_t = frame.t_ns
+        self.start_ns = frame.t_ns if self.start_ns is None else self.start_ns
         uv, conf, obs3, m3, contact, evidence, person, has_contacts = self._observe(frame)
         cam, intr = self._camera(frame)
         rel3d = self._rel3d(frame)
@@ -367,6 +369,15 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         if e >= 0 and not self.rows[e].emitted:
             out.append(self._emit(e, stage, intr if cam_used is not None else "none", has_contacts))
         return out
+
+    def _lift_young(self, t_ns: int) -> bool:
+        """The lift moves fast (FootLift young_rate) while the floor is young, and on a given
+        floor for as long after a (re)start (`young_s`): the body's size is still settling
+        there (_size_from_floor), and at the slow rate the feet of a run sat 27 mm off the given
+        floor against 12 mm on the estimated one (tests/test_recon_feet.py, a small body)."""
+        if self.floor.given:
+            return self.start_ns is not None and t_ns - self.start_ns < self.floor.young_ns
+        return self.floor.young(t_ns)
 
     def _size_from_floor(self, row: _Row) -> None:
         """A given floor fixes the body's size. From one camera the body is known only up to
@@ -463,11 +474,13 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
         # Every solver step ends in a retraction with the current lengths, so the window is a
         # pose of the skeleton: the rotations of its IK reproduce it by FK (fk_err_mm).
         joints = self.floor.to_world(self.x[e])
-        if self.lift is not None and self.floor.known and self.foot_lock != "never":
+        if self.lift is not None and self.foot_lock != "never":
             # on a given floor a foot point in contact lies GIVEN_FOOT_M above it (a fitted
-            # floor passes through the foot points themselves)
+            # floor passes through the foot points themselves). Before the first fit too: the
+            # guess (under the first frame's lowest foot) is what is shown, and a dash's first
+            # fit can take 20-50 frames (its feet 0.1-0.4 m off the shown floor meanwhile).
             feet_h = joints[FOOT_POINT_INDEX[row.contact >= 0.5], 1] - self.given_foot_m
-            joints[:, 1] -= self.lift.update(feet_h)
+            joints[:, 1] -= self.lift.update(feet_h, young=self._lift_young(row.frame.t_ns))
         lrot, root = sk.ik(joints, self.lengths.value)
         row.emitted, row.emit_cam = True, self.x[e].copy()
         fk_err = float(np.abs(sk.bone_lengths(joints)[sk.BONES] - self.lengths.value[sk.BONES]).max())

@@ -92,3 +92,41 @@ def test_foot_lift_follows_the_feet_in_contact_and_holds_without_them():
     assert abs(slow.update(np.array([0.4])) - 0.2) < 1e-9
     lift.reset()
     assert lift.value_m == 0.0
+
+
+def test_young_floor_is_fitted_from_a_few_stances_and_refitted_every_frame():
+    """A dash: two or three feet a stance, a stance every few frames, along a straight path. The
+    first fit comes from 8 points (min_points; it took 20 and then 10 more contact frames) and,
+    young, every frame with contacts refits: the floor's normal contains the path at once
+    (the body-up prior is 15 degrees off, a runner's lean)."""
+    cam_n, d = plane_from_pitch(1.5, 10.0)
+    a = np.cross(cam_n, [0.0, 0, 1])
+    a /= np.linalg.norm(a)                                  # the path: across the image, on the floor
+    start = -d * cam_n + np.array([0.0, 0.0, 6.0]) - (np.array([0.0, 0.0, 6.0]) @ cam_n) * cam_n
+    lean = np.radians(15.0)
+    prior = np.cos(lean) * cam_n + np.sin(lean) * a         # the body's up, leaning along the path
+    fl = FloorEstimate()
+    fl.bootstrap(start[None], prior)
+    fits, t = [], 0
+    for stance in range(3):
+        foot = start + a * 1.2 * stance
+        fl.add(np.array([foot, foot + 0.1 * a, foot + 0.02 * a]), t, "contacts")
+        fits.append(fl.known)
+        t += 10 * 33_000_000
+    assert fits == [False, False, True]                     # 9 points: fitted on the third stance
+    angle = np.degrees(np.arccos(np.clip(fl.n @ cam_n, -1, 1)))
+    assert angle < 0.5 and abs(fl.d - d) < 0.02, (angle, fl.d, d)
+    before = fl.refits
+    fl.add(np.array([start + a * 3.7]), t + 33_000_000, "contacts")
+    assert fl.refits == before + 1                          # young: refitted on the next frame
+
+
+def test_foot_lift_moves_faster_while_the_floor_is_young():
+    """young=True (the floor not settled: before its first fit and 2 s after): the offset moves
+    at young_rate, at most young_max_step_m a frame; then at rate, max_step_m."""
+    lift = FootLift()
+    assert abs(lift.update(np.array([0.04]), young=True) - 0.7 * 0.04) < 1e-9
+    lift.reset()
+    assert abs(lift.update(np.array([0.2]), young=True) - 0.05) < 1e-9
+    lift.reset()
+    assert abs(lift.update(np.array([0.2])) - 0.03) < 1e-9

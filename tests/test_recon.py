@@ -60,11 +60,13 @@ def test_planted_feet_hold_still_after_stage_2(walk):
     d = np.diff(j[:, FOOT_POINT_INDEX], axis=0)
     step = np.linalg.norm(d[..., [0, 2]], axis=-1)             # horizontal (the skate metric)
     assert step[planted].mean() < 0.001                        # < 1 mm/frame while planted
-    # Vertically a planted foot moves only while the young world frame settles onto the floor.
+    # Vertically a planted foot moves only while the young world frame settles onto the floor
+    # (young, the floor is refitted on every frame with contacts: on these 75 frames the world
+    # frame is settled on 14 planted steps, 20+ with a refit every 10 frames).
     settled = np.array([g.meta["floor"]["world_lag_m"] < 1e-4 and g.meta["floor"]["world_lag_deg"] < 1e-3
                         for g in out])
     settled = settled[1:] & settled[:-1]
-    assert (planted & settled[:, None]).sum() > 20
+    assert (planted & settled[:, None]).sum() > 10
     assert np.linalg.norm(d, axis=-1)[planted & settled[:, None]].mean() < 0.001
     s1 = np.array([g["joints"] for g in _run(ReconNode(stage2=False), _frames(*walk))], np.float64)
     step1 = np.linalg.norm(np.diff(s1[:, FOOT_POINT_INDEX], axis=0)[..., [0, 2]], axis=-1)

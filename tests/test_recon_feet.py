@@ -235,3 +235,32 @@ def test_replay_turns_the_world_about_the_shown_planted_foot():
     replay = _score(obs, E.run_recon(obs, clean[0], clean[1], E.run_contacts(obs, clean[0], clean[1], "centred"),
                                      variant="centred", **QUALITY["replay"]["recon"]))
     assert replay["skate"] < 0.8 * live["skate"] and replay["pa"] < live["pa"], (live, replay)
+
+
+def test_the_floor_under_a_short_dash():
+    """A dash (test split, 99 frames, predicted contacts): its stances are 2-3 frames in 10. The
+    floor used to wait for 20 contact points and then refit every 10 contact frames, with the
+    lift off until the first fit: the feet in contact sat 81 mm (median) off the floor. Now the
+    first fit comes from 8 points, young every contact frame refits, the lift runs from the
+    first frame and faster while the floor is young: 18 mm (with those old fit settings and the
+    old lift rate, the lift on from the start: 34 mm)."""
+    from planted.nodes._floor import FloorEstimate, FootLift
+    from planted.nodes.recon import ReconNode
+    obs, clean = _take("dash", 99)
+    states = E.run_contacts(obs, clean[0], clean[1])
+
+    def go(old: bool) -> dict:
+        node = ReconNode()
+        if old:
+            node.floor = FloorEstimate(min_points=20, young_refit_frames=10)
+            node.lift = FootLift(young_rate=0.5, young_max_step_m=0.03)
+        world, cam = [], []
+        for f in E._frames(obs, clean[0], clean[1], states):
+            for g in node.process(f):
+                j = E.body25_joints(g) if "joints" in g.arrays else np.full((25, 3), np.nan)
+                world.append(j)
+                cam.append(node.floor.to_camera(j))
+        return _score(obs, (np.array(world), np.array(cam)))
+    old, new = go(True), go(False)
+    assert new["foot_h"] < 0.03 and new["foot_h"] < 0.7 * old["foot_h"], (old, new)
+    assert new["pitch"] < 3.0 and new["skate"] <= old["skate"] + 0.0005, (old, new)
