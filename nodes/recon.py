@@ -350,12 +350,16 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
             self.floor.update_prior(up)
         # The world frame turns about a planted foot of the frame emitted last (t - 1 - lag):
         # with a lag the newest frame's foot is not the one shown, and turning about it slid the
-        # shown planted foot (replay dash skate test 9.6 -> 2.4 mm/frame, docs/recon.md).
+        # shown planted foot (replay dash skate test 9.6 -> 2.4 mm/frame, docs/recon.md). Its
+        # clock is the emitted frames' too, as the floor fits' (they add emitted frames): by the
+        # newest frame's, the world frame left its young phase `lag` frames before the fits did
+        # and followed their last young changes at the slow rate (replay world 2-4 degrees behind
+        # the estimate for seconds).
         k = len(self.rows) - 2 - self.lag
         prev = self.rows[k] if k >= 0 else None
         planted = None if prev is None else prev.lock >= 1.0
         self.floor.step(self.x[k, FOOT_POINT_INDEX[planted]].mean(0) if planted is not None and planted.any() else None,
-                        frame.t_ns)
+                        self.rows[max(k + 1, 0)].frame.t_ns)
         pb = self._problem(cam_used, rel3d)
         x, stage = self._solve(pb, row, cam_used, rel3d)
         if not np.isfinite(x).all():

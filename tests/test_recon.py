@@ -330,3 +330,19 @@ def test_onset_hold_only_in_fast_motion(walk):
         for f in seq:
             always.process(f)
         assert always._fast_enough_for_onset()
+
+
+def test_with_a_lag_the_world_frame_runs_on_the_emitted_frames_clock(walk):
+    """The floor fits add emitted frames, so their young phase runs on the emitted frames' clock;
+    the world frame that follows them must too (by the newest frame's it left its young phase
+    `lag` frames early and then trailed the last young fits by degrees at 1e-3 rad a frame), and
+    it turns about the planted foot of the frame emitted last."""
+    node = ReconNode(lag=5, window=12)
+    seen = []
+    step = node.floor.step
+    node.floor.step = lambda pivot=None, t_ns=None: (seen.append(t_ns), step(pivot, t_ns))[1]
+    out = _run(node, _frames(*walk))
+    take = walk[0]
+    assert [g.frame for g in out] == list(range(len(take.t_ns)))
+    # frame k's step: before it is solved, for the frame emitted after it (k - lag)
+    assert seen == [int(take.t_ns[max(k - 5, 0)]) for k in range(len(take.t_ns))]
