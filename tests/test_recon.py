@@ -60,11 +60,13 @@ def test_planted_feet_hold_still_after_stage_2(walk):
     d = np.diff(j[:, FOOT_POINT_INDEX], axis=0)
     step = np.linalg.norm(d[..., [0, 2]], axis=-1)             # horizontal (the skate metric)
     assert step[planted].mean() < 0.001                        # < 1 mm/frame while planted
-    # Vertically a planted foot moves only while the young world frame settles onto the floor.
+    # Vertically a planted foot moves only while the young world frame settles onto the floor
+    # (young, the floor is refitted on every frame with contacts: on these 75 frames the world
+    # frame is settled on 14 planted steps, 20+ with a refit every 10 frames).
     settled = np.array([g.meta["floor"]["world_lag_m"] < 1e-4 and g.meta["floor"]["world_lag_deg"] < 1e-3
                         for g in out])
     settled = settled[1:] & settled[:-1]
-    assert (planted & settled[:, None]).sum() > 20
+    assert (planted & settled[:, None]).sum() > 10
     assert np.linalg.norm(d, axis=-1)[planted & settled[:, None]].mean() < 0.001
     s1 = np.array([g["joints"] for g in _run(ReconNode(stage2=False), _frames(*walk))], np.float64)
     step1 = np.linalg.norm(np.diff(s1[:, FOOT_POINT_INDEX], axis=0)[..., [0, 2]], axis=-1)
@@ -328,3 +330,19 @@ def test_onset_hold_only_in_fast_motion(walk):
         for f in seq:
             always.process(f)
         assert always._fast_enough_for_onset()
+
+
+def test_with_a_lag_the_world_frame_runs_on_the_emitted_frames_clock(walk):
+    """The floor fits add emitted frames, so their young phase runs on the emitted frames' clock;
+    the world frame that follows them must too (by the newest frame's it left its young phase
+    `lag` frames early and then trailed the last young fits by degrees at 1e-3 rad a frame), and
+    it turns about the planted foot of the frame emitted last."""
+    node = ReconNode(lag=5, window=12)
+    seen = []
+    step = node.floor.step
+    node.floor.step = lambda pivot=None, t_ns=None: (seen.append(t_ns), step(pivot, t_ns))[1]
+    out = _run(node, _frames(*walk))
+    take = walk[0]
+    assert [g.frame for g in out] == list(range(len(take.t_ns)))
+    # frame k's step: before it is solved, for the frame emitted after it (k - lag)
+    assert seen == [int(take.t_ns[max(k - 5, 0)]) for k in range(len(take.t_ns))]
