@@ -53,6 +53,9 @@ threadpool_limits(limits=1, user_api="blas")
 _PBTRF, _PBTRS = sla.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
 # The compiled assembly of the normal equations (nodes/_assembly.py); False: the numpy one.
 COMPILED = os.environ.get("PLANTED_COMPILED", "1") != "0"
+# The terms built in the kernel too (_assembly.standard_terms); False (PLANTED_COMPILED_TERMS=0):
+# built in numpy, assembled compiled (for A/B runs of the same code).
+COMPILED_TERMS = os.environ.get("PLANTED_COMPILED_TERMS", "1") != "0"
 
 J = sk.J
 NV = 3 * J                      # variables per frame
@@ -615,7 +618,7 @@ def normal_equations(x: np.ndarray, pb: Problem, stage: int):
     (PLANTED_COMPILED=0 in the environment): the numpy assembly."""
     if not COMPILED:
         return normal_equations_numpy(x, pb, stage)
-    if standard_terms_current():
+    if COMPILED_TERMS and standard_terms_current():
         out = _normal_equations_standard(x, pb, stage)
         if out is not None:
             return out
