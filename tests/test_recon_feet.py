@@ -106,8 +106,9 @@ def test_a_given_floor_sizes_a_small_body(run_scores):
     assert est["scale"] < 0.95 and abs(given["scale"] - 1.0) < min(0.05, 0.7 * abs(est["scale"] - 1.0)), (est, given)
     # 2D and skate better (6.56 against 5.08 px, 1.6 against 0.9 mm/frame): the body is sized from
     # 10 foot points (ReconNode._size_from_floor; with 30 it stayed unsized until frame 39: 6.14 px,
-    # 1.3 mm/frame). Feet within 1 mm, not better: since the young foot lift (branch dash) the
-    # estimated floor's feet came to 12.5 mm (27.0 before), the given floor's to 13.3 (21.3).
+    # 1.3 mm/frame). Feet within 1 mm, not better (open): since the young foot lift (branch dash,
+    # ReconNode._lift_young) the estimated floor's feet came to 12.5 mm (27.0 before), the given
+    # floor's to 13.3 (21.3).
     assert given["px"] < est["px"] - 0.5 and given["skate"] < est["skate"], (est, given)
     assert given["foot_h"] < est["foot_h"] + 0.001 and abs(given["pa"] - est["pa"]) < 0.0005, (est, given)
 
