@@ -101,7 +101,9 @@ class ReconNode(InputMixin, InitMixin, LockMixin, Node):
     lag               -- emit frame t - lag (0 live); must be < window - 2
     iterations        -- stage-1 LM steps per frame (the window slides, so each frame gets W x this)
     iterations2       -- stage-2 LM steps per frame
-    stage2            -- False: stage 1 only (the SFV-like baseline)
+    stage2            -- False: stage 1 only (the SFV-like baseline). Contact states still
+                         lock feet for the emitted frame's leg IK: the eval's stage-1 row
+                         gives it no contacts (offline/eval_recon.py); an A/B must too
     stage1_frames     -- with stage 2 on: stage 1 moves only this many newest frames
     lock_unseen       -- a lock may start on a foot point that is not seen (outside the image,
                          occluded) when its contact state says so (the window's estimate is
