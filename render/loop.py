@@ -73,21 +73,30 @@ class Lossless:
         return self._q.empty()
 
 
+class Ema:
+    """An exponential moving average (None until the first value)."""
+
+    def __init__(self, weight: float = 0.1):
+        self.weight, self.value = weight, None
+
+    def add(self, v: float) -> None:
+        self.value = v if self.value is None else (1 - self.weight) * self.value + self.weight * v
+
+
 class Rate:
     """Events per second, from an exponential moving average of the intervals between mark()s."""
 
     def __init__(self, weight: float = 0.1):
-        self.weight, self.dt_s, self.last_s = weight, None, None
+        self.dt_s, self.last_s = Ema(weight), None
 
     def mark(self, now_s: float) -> None:
         if self.last_s is not None:
-            dt = now_s - self.last_s
-            self.dt_s = dt if self.dt_s is None else (1 - self.weight) * self.dt_s + self.weight * dt
+            self.dt_s.add(now_s - self.last_s)
         self.last_s = now_s
 
     @property
     def per_s(self) -> float:
-        return 1.0 / self.dt_s if self.dt_s else 0.0
+        return 1.0 / self.dt_s.value if self.dt_s.value else 0.0
 
 
 class RenderLoop(threading.Thread):
@@ -118,7 +127,7 @@ class RenderLoop(threading.Thread):
         self.errors = 0                 # frames that failed to render (logged once)
         self._rendering = False         # a frame is being drawn now (the render thread's flag)
         self._last = None
-        self._render_s = None           # time per render (EMA)
+        self._render_s = Ema()          # time per render
         self._renders = Rate()          # images rendered per second
         self._inputs = Rate()           # frames the sink got per second, rendered or not
 
@@ -164,7 +173,7 @@ class RenderLoop(threading.Thread):
         """render_fps: images rendered per second (on demand: as fast as the clients take
         them); input_fps: frames the sink gets per second; render_ms: time per image."""
         return {"render_fps": self._renders.per_s, "input_fps": self._inputs.per_s,
-                "render_ms": 1e3 * self._render_s if self._render_s else 0.0,
+                "render_ms": 1e3 * self._render_s.value if self._render_s.value else 0.0,
                 "dropped": self.dropped, "rendered": self.rendered}
 
     def draw(self, scene: Scene, frame, new: bool) -> np.ndarray:
@@ -267,7 +276,7 @@ class RenderLoop(threading.Thread):
                         raise
                     continue
                 dt = time.perf_counter() - t0
-                self._render_s = dt if self._render_s is None else 0.9 * self._render_s + 0.1 * dt
+                self._render_s.add(dt)
                 self._renders.mark(time.monotonic())
                 if new:
                     self.rendered += 1

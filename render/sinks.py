@@ -47,15 +47,20 @@ def parse_size(text: str, default=(1280, 720)) -> tuple[int, int]:
     return w, h
 
 
+# the two live previews' (window, web) render priority options: the same words for both
+_PREVIEW_NICE = ("the render thread's nice value (0..19): above the pipeline's own 0 the preview takes "
+                 "only the CPU time the capture leaves over")
+_PREVIEW_SCHED_IDLE = ("render at the scheduler's idle priority (Linux SCHED_IDLE): any pipeline thread that "
+                       "wakes on the render's core takes it at once; nice alone orders threads only within "
+                       "the sink's own process (docs/preview.md)")
+
+
 @dataclass(frozen=True)
 class PreviewOptions:
     width: int = option(1280, "window width (preview:WIDTHxHEIGHT)", "px")
     height: int = option(720, "window height", "px")
-    nice: int = option(10, "the render thread's nice value (0..19): above the pipeline's own 0 the "
-                           "preview takes only the CPU time the capture leaves over")
-    sched_idle: bool = option(True, "render at the scheduler's idle priority (Linux SCHED_IDLE): any pipeline "
-                                    "thread that wakes on the render's core takes it at once; nice alone "
-                                    "orders threads only within the sink's own process (docs/preview.md)")
+    nice: int = option(10, _PREVIEW_NICE)
+    sched_idle: bool = option(True, _PREVIEW_SCHED_IDLE)
 
 
 @dataclass(frozen=True)
@@ -91,11 +96,8 @@ class WebOptions:
     max_fps: float = option(0.0, "on demand: render at most this many images a second (0: as fast as the "
                                  "clients read); a frame that comes sooner is held, counted `unwatched` if "
                                  "replaced", "images/s")
-    nice: int = option(10, "the render thread's nice value (0..19): above the pipeline's own 0 the "
-                           "preview takes only the CPU time the capture leaves over")
-    sched_idle: bool = option(True, "render at the scheduler's idle priority (Linux SCHED_IDLE): any pipeline "
-                                    "thread that wakes on the render's core takes it at once; nice alone "
-                                    "orders threads only within the sink's own process (docs/preview.md)")
+    nice: int = option(10, _PREVIEW_NICE)
+    sched_idle: bool = option(True, _PREVIEW_SCHED_IDLE)
 
 
 class RenderSink(Sink):
